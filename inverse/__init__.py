@@ -1,0 +1,57 @@
+"""inverse: infer the interparticle friction law from rheometer flow curves.
+
+Closure path (section 5 of Lobry et al. 2019): read and validate flow curves,
+correct parallel-plate rim values (Mooney-Rabinowitsch, eq. 4.2), flag
+settling (Shields number, eq. 4.1), fit Sigma_c and the friction law mu(Fn)
+through the viscosity closure (eqs. 3.1-3.5) with Laplace uncertainties, and
+extract alpha0(Sigma), phi_m(Sigma), mu_eff(Fn) per stress (figures 12, 13, 17).
+"""
+from .fit import (
+    CLOSURE_FIELDS as CLOSURE_FIELDS,
+    IDENTIFIABILITY_NOTE as IDENTIFIABILITY_NOTE,
+    FitResult as FitResult,
+    FlowCurveProblem as FlowCurveProblem,
+    JammingTable as JammingTable,
+    build_problem as build_problem,
+    estimate_log_scatter as estimate_log_scatter,
+    fit_flow_curves as fit_flow_curves,
+    per_stress_jamming as per_stress_jamming,
+    simulate_flow_curves as simulate_flow_curves,
+)
+from .flowcurve import (
+    FlowCurves as FlowCurves,
+    flow_curves_from_arrays as flow_curves_from_arrays,
+    read_flow_curves as read_flow_curves,
+    write_flow_curves as write_flow_curves,
+)
+from .rheometry import (
+    correct_rim_values as correct_rim_values,
+    log_slope as log_slope,
+    mooney_rabinowitsch as mooney_rabinowitsch,
+    parallel_plate_rim_stress as parallel_plate_rim_stress,
+    settling_flags as settling_flags,
+    shields_number as shields_number,
+)
+
+__all__ = [
+    "CLOSURE_FIELDS",
+    "IDENTIFIABILITY_NOTE",
+    "FitResult",
+    "FlowCurveProblem",
+    "FlowCurves",
+    "JammingTable",
+    "build_problem",
+    "correct_rim_values",
+    "estimate_log_scatter",
+    "fit_flow_curves",
+    "flow_curves_from_arrays",
+    "log_slope",
+    "mooney_rabinowitsch",
+    "parallel_plate_rim_stress",
+    "per_stress_jamming",
+    "read_flow_curves",
+    "settling_flags",
+    "shields_number",
+    "simulate_flow_curves",
+    "write_flow_curves",
+]

@@ -1,0 +1,649 @@
+"""Force Coupling Method (FCM) far field on a Lees-Edwards sheared periodic grid.
+
+References: Maxey & Patel 2001 (Int. J. Multiphase Flow 27:1603), Lomholt &
+Maxey 2003 (J. Comput. Phys. 184:381), Yeo & Maxey 2010 (J. Comput. Phys.
+229:2401); DESIGN.md "Hydrodynamics". Units: lengths in a1, viscosity eta0
+(default 1), forces in any unit F; velocities come out in F/(eta0 a1).
+
+Each particle n (centre Y, radius a) exerts on the fluid the force density
+(Lomholt & Maxey 2003, eq. 2.1)
+
+    f(x) = F Delta_M(x - Y) + G . grad Delta_D(x - Y),   G = S + 1/2 eps . T,
+
+with Gaussian envelopes Delta_M of width sigma = a/sqrt(pi) (exact Stokes drag
+6 pi eta a) and Delta_D of width sigma_D = a/(6 sqrt(pi))^(1/3) (exact rotlet
+mobility 1/(8 pi eta a^3) and exact Einstein stresslet (20/3) pi eta a^3 E:
+both follow from averaging with the same Delta_D). F, T are the force and
+torque on the fluid (the external ones on the particle in a mobility problem),
+S the stresslet (Batchelor's sign: S = (20/3) pi eta a^3 E_inf for a rigid
+sphere in strain). The disturbance flow is the zero-mean periodic Stokes
+solution, one real FFT round trip:
+
+    u_hat(k) = (I - k k / k^2) f_hat(k) / (eta k^2),   k != 0.
+
+Particle velocity, rotation and strain rate are Gaussian averages (eqs 2.4-2.6)
+
+    U = int u Delta_M,  Omega = 1/2 int (curl u) Delta_D,
+    E = 1/2 int (grad u + grad u^T) Delta_D,
+
+evaluated by parts (-int u (x) grad Delta_D), so that interpolation is exactly
+the adjoint of spreading: the discrete grand mobility [U; Omega; -E] = M [F; T; S]
+is symmetric positive semi-definite to rounding, and the rigidity problem
+M_SS S = E_inf + E(F, T) is solved by preconditioned conjugate gradients.
+
+Lees-Edwards: the disturbance is periodic on the sheared lattice
+(L, 0, 0), (s L, L, 0), (0, 0, L), s the strain offset folded to [-1/2, 1/2).
+The grid is the oblique lattice x_ijk = ((i + s j) h, j h, k h), h = L / n,
+whose DFT wave vectors are k = 2 pi / L (n1, n2 - s n1, n3); every Gaussian is
+evaluated with the true Cartesian distance of a node to the particle centre,
+taking the nodes around the centre with unwrapped indices (the minimum image,
+since the support radius is below L/2) and wrapping indices mod n to address
+the grid. Spreading and interpolation touch P^3 nodes per particle (P points
+across the truncated support), so one round trip costs
+O(N P^3 + n^3 log n).
+
+Nyquist modes (|n_i| = n/2 for even n) are dropped: on the oblique grid their
+wave vector is not the negative of their conjugate partner's, which would make
+the operator non-symmetric; with a resolved Gaussian they carry ~exp(-pi^2
+sigma_D^2/h^2) of the spectrum.
+
+Resolution: the quadrature/aliasing error of a Gaussian of width sigma on a
+grid of spacing h scales as exp(-pi^2 sigma^2 / h^2) (first alias at
+|k| = 2 pi / h; measured: 3 exp(-pi^2 sigma_D^2 / h^2) for the rotational
+mobility, 0.1 exp(-pi^2 sigma^2 / h^2) for the translational one). The sheared
+grid shrinks the resolved zone by up to sqrt(1 + s^2) <= sqrt(5)/2.
+``grid_for_accuracy`` turns a tolerance into n_grid with that rule applied to
+sigma_D of the smallest particle, and ``support_half_width`` into the
+truncation radius of the Gaussian windows.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "HASIMOTO_CONSTANT",
+    "FCMGrid",
+    "FCMInfo",
+    "FCMResult",
+    "FCMSolver",
+    "monopole_width",
+    "dipole_width",
+    "fold_strain_offset",
+    "simple_shear_gradient",
+    "grid_for_accuracy",
+    "support_half_width",
+    "fcm_solver",
+    "periodic_self_mobility",
+    "stresslet_stress",
+]
+
+# Hasimoto 1959: point force in a simple cubic array, U 6 pi eta a / F =
+# 1 - 2.837297 a/L + ...; universal for any compact regularisation.
+HASIMOTO_CONSTANT = 2.8372974794806
+
+_SQRT_PI = math.sqrt(math.pi)
+_DIPOLE_FACTOR = (6.0 * _SQRT_PI) ** (1.0 / 3.0)
+
+# Levi-Civita symbol, float so it contracts with float arrays.
+_EPS = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_i, _j, _k] = 1.0
+    _EPS[_i, _k, _j] = -1.0
+
+
+def monopole_width(radius):
+    """Gaussian width of the force monopole, sigma = a / sqrt(pi) (length).
+
+    Gives the exact Stokes drag of an isolated sphere (Maxey & Patel 2001)."""
+    return radius / _SQRT_PI
+
+
+def dipole_width(radius):
+    """Gaussian width of the dipole, sigma_D = a / (6 sqrt(pi))^(1/3) (length).
+
+    Gives the exact rotational mobility 1/(8 pi eta a^3) and the exact Einstein
+    stresslet (20/3) pi eta a^3 E of an isolated rigid sphere (Lomholt & Maxey
+    2003, eq. 2.9)."""
+    return radius / _DIPOLE_FACTOR
+
+
+def fold_strain_offset(strain_offset):
+    """Lees-Edwards offset s (image shift / L, dimensionless) folded to [-1/2, 1/2).
+
+    s and s + m (m integer) describe the same sheared lattice; the folded one
+    keeps the oblique grid closest to orthogonal (DESIGN.md, Lees-Edwards)."""
+    return strain_offset - jnp.floor(strain_offset + 0.5)
+
+
+def simple_shear_gradient(shear_rate):
+    """Velocity gradient G (3, 3) of simple shear u = shear_rate y e_x, u = G x.
+
+    Rate of strain E = (G + G^T)/2, ambient rotation Omega = -shear_rate/2 e_z."""
+    return jnp.zeros((3, 3)).at[0, 1].set(shear_rate)
+
+
+# ----------------------------------------------------------------------------
+# Grid and accuracy
+# ----------------------------------------------------------------------------
+
+# Sheared-grid loss of resolution at |s| = 1/2 (see module docstring).
+_SHEAR_RESOLUTION_FACTOR = math.sqrt(1.25)
+
+
+def _smooth_size(n: int) -> int:
+    """Smallest even n' >= n whose prime factors are 2, 3, 5 (fast FFT sizes)."""
+    m = max(int(n), 2)
+    while True:
+        if m % 2 == 0:
+            k = m
+            for p in (2, 3, 5):
+                while k % p == 0:
+                    k //= p
+            if k == 1:
+                return m
+        m += 1
+
+
+def _validate_tolerance(tol):
+    if not (0.0 < tol < 1.0):
+        raise ValueError(f"tol must lie in (0, 1), got {tol}")
+
+
+def grid_for_accuracy(a_min: float, box_length: float, tol: float = 1e-6) -> int:
+    """Number of grid points per side for a relative mobility error of about tol.
+
+    Rule: h <= sigma_D(a_min) pi / (sqrt(ln(1/tol)) sqrt(5)/2) from the
+    exp(-pi^2 sigma_D^2 / h^2) aliasing error, the sqrt(5)/2 covering the most
+    sheared grid (|s| = 1/2); the result is rounded up to an even 2-3-5 smooth
+    size. Measured errors are in benchmarks/fcm_error_vs_runtime.py.
+
+    Args:
+      a_min: smallest particle radius (length).
+      box_length: cubic box side L (length).
+      tol: target relative error of the self mobilities, in (0, 1).
+    Returns:
+      n_grid (int).
+    """
+    _validate_tolerance(tol)
+    if a_min <= 0 or box_length <= 0:
+        raise ValueError(f"a_min and box_length must be positive, got {a_min}, {box_length}")
+    h_max = dipole_width(a_min) * math.pi / (
+        math.sqrt(math.log(1.0 / tol)) * _SHEAR_RESOLUTION_FACTOR)
+    return _smooth_size(math.ceil(box_length / h_max))
+
+
+def support_half_width(a_max: float, h: float, tol: float = 1e-6) -> int:
+    """Half width p (in nodes) of the Gaussian windows: P = 2 p + 1 nodes per side.
+
+    The window (the nodes nearest the centre, +- p) covers at least (p - 1/2) h
+    in every direction. The measured truncation error of the self mobilities
+    is about 0.02 exp(-R^2 / (2 sigma^2)) for a covered half width R
+    (benchmarks/fcm_error_vs_runtime.py), so R = sigma(a_max) sqrt(2 ln(0.1/tol)),
+    sigma of the monopole (the wider Gaussian).
+    """
+    _validate_tolerance(tol)
+    radius = monopole_width(a_max) * math.sqrt(2.0 * math.log(max(0.1 / tol, 1.0)))
+    return int(math.ceil(radius / h + 0.5))
+
+
+@dataclasses.dataclass(frozen=True)
+class FCMGrid:
+    """Static description of the FCM grid (all Python numbers).
+
+    box_length: cubic box side L (length); n_grid: points per side n;
+    half_width: Gaussian window half width p (window P = 2p + 1 nodes per side);
+    viscosity: eta; radius_range: (a_min, a_max) the grid was sized for;
+    fold_strain: whether the strain offset is folded to [-1/2, 1/2).
+    """
+
+    box_length: float
+    n_grid: int
+    half_width: int
+    viscosity: float
+    radius_range: tuple[float, float]
+    fold_strain: bool
+
+    @property
+    def h(self) -> float:
+        """Grid spacing L / n (length)."""
+        return self.box_length / self.n_grid
+
+    @property
+    def window(self) -> int:
+        """Nodes per side of each particle's Gaussian window, P = 2p + 1."""
+        return 2 * self.half_width + 1
+
+    @property
+    def volume(self) -> float:
+        """Box volume L^3 (the sheared cell has the same volume)."""
+        return self.box_length**3
+
+
+# ----------------------------------------------------------------------------
+# Results
+# ----------------------------------------------------------------------------
+
+
+class FCMInfo(NamedTuple):
+    """Convergence report of the stresslet (rigidity) iteration; traced scalars.
+
+    iterations: conjugate-gradient iterations (one FFT round trip each).
+    residual: the Gaussian-averaged strain rate left on the particles (ambient
+      plus disturbance, recomputed from the final flow; 2-norm over particles)
+      relative to the natural scale sqrt(N |E_inf|^2 + sum |F_i / 6 pi eta
+      a_i^2|^2 + sum |T_i / 8 pi eta a_i^3|^2 + |E^0|^2), E^0 the strain rate
+      left by the initial stresslets (0 when all of these vanish).
+    converged: the iteration stopped on its tolerance, not on max_iterations.
+    fft_round_trips: FFT round trips in the call, iterations + 2.
+    """
+
+    iterations: jax.Array
+    residual: jax.Array
+    converged: jax.Array
+    fft_round_trips: jax.Array
+
+
+class FCMResult(NamedTuple):
+    """Rigid-particle FCM mobility solution.
+
+    velocity (N, 3): U_i, ambient flow G Y_i included.
+    angular_velocity (N, 3): Omega_i, ambient rotation included.
+    stresslet (N, 3, 3): S_i (symmetric, traceless); the particle-phase stress
+      is sum_i S_i / V (``stresslet_stress``).
+    info: FCMInfo.
+    """
+
+    velocity: jax.Array
+    angular_velocity: jax.Array
+    stresslet: jax.Array
+    info: FCMInfo
+
+
+class FCMSolver(NamedTuple):
+    """Pure, jitted FCM functions bound to one grid (returned by ``fcm_solver``).
+
+    Shapes: positions (N, 3), radii (N,), forces (N, 3), torques (N, 3),
+    stresslets (N, 3, 3), grid fields (3, n, n, n) indexed (i, j, k) on the
+    oblique grid, strain_offset a scalar.
+
+    spread(positions, radii, forces, torques, stresslets, strain_offset)
+        -> force density f on the grid (force / length^3).
+    stokes(force_density, strain_offset) -> zero-mean disturbance velocity u.
+    interpolate(velocity_field, positions, radii, strain_offset)
+        -> (U (N, 3), Omega (N, 3), E (N, 3, 3)), Gaussian averages of u.
+    apply(positions, radii, forces, torques, stresslets, strain_offset)
+        -> (U, Omega, E): the grand mobility with given stresslets, one round
+        trip, disturbance only (no ambient flow). Linear in (F, T, S);
+        [U; Omega; -E] = M [F; T; S] with M symmetric positive semi-definite.
+    mobility(positions, radii, forces, torques, strain_offset,
+             velocity_gradient=None, stresslet_guess=None) -> FCMResult:
+        rigid particles: stresslets such that every particle's averaged strain
+        rate is zero in the ambient flow u_inf = G x (G traceless).
+    grid: the FCMGrid.
+    """
+
+    spread: Callable
+    stokes: Callable
+    interpolate: Callable
+    apply: Callable
+    mobility: Callable
+    grid: FCMGrid
+
+
+# ----------------------------------------------------------------------------
+# Internals
+# ----------------------------------------------------------------------------
+
+
+class _Stencil(NamedTuple):
+    """Per-particle Gaussian windows on the oblique grid (positions fixed).
+
+    index (N, P, P, P) int32: flat grid index of node (dj, di, dk), row-major
+      over (i, j, k); the x index of a row depends on the row j (oblique grid).
+    rx (N, P, P), ry (N, P), rz (N, P): Cartesian offsets node - centre.
+    sigma, sigma_d (N,): monopole and dipole widths.
+    """
+
+    index: jax.Array
+    rx: jax.Array
+    ry: jax.Array
+    rz: jax.Array
+    sigma: jax.Array
+    sigma_d: jax.Array
+
+
+def _traceless_symmetric(x):
+    """Projection of (..., 3, 3) onto symmetric traceless matrices."""
+    sym = 0.5 * (x + jnp.swapaxes(x, -1, -2))
+    trace = jnp.trace(sym, axis1=-2, axis2=-1)
+    return sym - trace[..., None, None] * jnp.eye(3) / 3.0
+
+
+def _vdot(a, b):
+    return jnp.sum(a * b)
+
+
+def _make_operators(grid: FCMGrid):
+    """The spreading, Stokes and interpolation operators of one grid (unjitted)."""
+    n, h, p, eta = grid.n_grid, grid.h, grid.half_width, grid.viscosity
+    offsets = jnp.arange(-p, p + 1, dtype=jnp.float64)
+    cell_volume = h**3  # the oblique cell has unit shear determinant
+
+    # Integer wave numbers of the rfftn layout (axis 0: i, 1: j, 2: k).
+    n1 = np.fft.fftfreq(n, 1.0 / n)[:, None, None]
+    n2 = np.fft.fftfreq(n, 1.0 / n)[None, :, None]
+    n3 = np.fft.rfftfreq(n, 1.0 / n)[None, None, :]
+    keep = np.ones((n, n, n // 2 + 1), dtype=bool)
+    if n % 2 == 0:
+        keep &= (np.abs(n1) != n // 2) & (np.abs(n2) != n // 2) & (n3 != n // 2)
+    keep[0, 0, 0] = False  # zero mean flow: no net force on the periodic box
+    keep = jnp.asarray(keep)
+    n1, n2, n3 = (jnp.asarray(v) for v in (n1, n2, n3))
+    two_pi_over_l = 2.0 * math.pi / grid.box_length
+
+    def strain(strain_offset):
+        s = jnp.asarray(strain_offset, dtype=jnp.float64)
+        return fold_strain_offset(s) if grid.fold_strain else s
+
+    def stencil(positions, radii, s) -> _Stencil:
+        x, y, z = positions[:, 0], positions[:, 1], positions[:, 2]
+        j = jnp.round(y / h)[:, None] + offsets  # (N, P) rows
+        k = jnp.round(z / h)[:, None] + offsets
+        # Nearest node along x of each row j of the oblique grid.
+        i = jnp.round(x[:, None] / h - s * j)[:, :, None] + offsets  # (N, Pj, Pi)
+        rx = (i + s * j[:, :, None]) * h - x[:, None, None]
+        ry = j * h - y[:, None]
+        rz = k * h - z[:, None]
+        ii = jnp.mod(i.astype(jnp.int32), n)
+        jj = jnp.mod(j.astype(jnp.int32), n)
+        kk = jnp.mod(k.astype(jnp.int32), n)
+        index = (ii[:, :, :, None] * n + jj[:, :, None, None]) * n + kk[:, None, None, :]
+        return _Stencil(index, rx, ry, rz, monopole_width(radii), dipole_width(radii))
+
+    def gaussians(st: _Stencil):
+        """Delta_M and Delta_D on the windows, (N, Pj, Pi, Pk) each (separable)."""
+
+        def one(width):
+            w2 = (2.0 * width**2)
+            gx = jnp.exp(-(st.rx**2) / w2[:, None, None])
+            gy = jnp.exp(-(st.ry**2) / w2[:, None])
+            gz = jnp.exp(-(st.rz**2) / w2[:, None])
+            norm = (math.pi * w2) ** -1.5
+            return (norm[:, None, None, None] * gy[:, :, None, None]
+                    * gx[:, :, :, None] * gz[:, None, None, :])
+
+        return one(st.sigma), one(st.sigma_d)
+
+    def spread_st(st: _Stencil, forces, torques, stresslets):
+        delta_m, delta_d = gaussians(st)
+        g = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
+        # G . grad Delta_D = -(G r) Delta_D / sigma_D^2, r = node - centre.
+        g_r = (jnp.einsum("nc,nji->njic", g[:, :, 0], st.rx)[:, :, :, None, :]
+               + jnp.einsum("nc,nj->njc", g[:, :, 1], st.ry)[:, :, None, None, :]
+               + jnp.einsum("nc,nk->nkc", g[:, :, 2], st.rz)[:, None, None, :, :])
+        values = (delta_m[..., None] * forces[:, None, None, None, :]
+                  - (delta_d / st.sigma_d[:, None, None, None] ** 2)[..., None] * g_r)
+        field = jnp.zeros((n**3, 3), dtype=values.dtype)
+        field = field.at[st.index.reshape(-1)].add(values.reshape(-1, 3))
+        return field.T.reshape(3, n, n, n)
+
+    def interpolate_st(st: _Stencil, velocity_field):
+        delta_m, delta_d = gaussians(st)
+        u = velocity_field.reshape(3, n**3).T[st.index]  # (N, Pj, Pi, Pk, 3)
+        velocity = cell_volume * jnp.einsum("njik,njikc->nc", delta_m, u)
+        w = u * (delta_d * (cell_volume / st.sigma_d[:, None, None, None] ** 2))[..., None]
+        # <d_d u_c> = -int u_c d_d Delta_D = int u_c r_d Delta_D / sigma_D^2.
+        grad = jnp.stack([
+            jnp.einsum("nji,njikc->nc", st.rx, w),
+            jnp.einsum("nj,njikc->nc", st.ry, w),
+            jnp.einsum("nk,njikc->nc", st.rz, w),
+        ], axis=1)  # (N, d, c)
+        rotation = 0.5 * jnp.einsum("ijk,njk->ni", _EPS, grad)
+        strain_rate = 0.5 * (grad + jnp.swapaxes(grad, 1, 2))
+        return velocity, rotation, strain_rate
+
+    def stokes(force_density, s):
+        f_hat = jnp.fft.rfftn(force_density, axes=(1, 2, 3))
+        kx = two_pi_over_l * n1
+        ky = two_pi_over_l * (n2 - s * n1)
+        kz = two_pi_over_l * n3
+        kx, ky, kz = jnp.broadcast_arrays(kx, ky, kz)
+        k2 = kx**2 + ky**2 + kz**2
+        # double where: k = 0 (and dropped Nyquist modes) never divide.
+        k2_safe = jnp.where(keep, k2, 1.0)
+        k_dot_f = (kx * f_hat[0] + ky * f_hat[1] + kz * f_hat[2]) / k2_safe
+        scale = jnp.where(keep, 1.0 / (eta * k2_safe), 0.0)
+        u_hat = jnp.stack([
+            (f_hat[0] - kx * k_dot_f) * scale,
+            (f_hat[1] - ky * k_dot_f) * scale,
+            (f_hat[2] - kz * k_dot_f) * scale,
+        ])
+        return jnp.fft.irfftn(u_hat, s=(n, n, n), axes=(1, 2, 3))
+
+    return strain, stencil, spread_st, interpolate_st, stokes
+
+
+def _pcg(matvec, b, precondition, rtol, atol, max_iterations):
+    """Preconditioned CG for symmetric positive-definite matvec; (x, iterations).
+
+    Stops when the residual 2-norm |r| <= rtol |b| + atol; b = 0 returns x = 0
+    at once."""
+    threshold = (rtol * jnp.sqrt(_vdot(b, b)) + atol) ** 2
+    x = jnp.zeros_like(b)
+    r = b
+    z = precondition(r)
+    rz = _vdot(r, z)
+
+    def cond(state):
+        _, r, _, _, it = state
+        return (it < max_iterations) & (_vdot(r, r) > threshold)
+
+    def body(state):
+        x, r, d, rz, it = state
+        ad = matvec(d)
+        alpha = rz / _vdot(d, ad)
+        x = x + alpha * d
+        r = r - alpha * ad
+        z = precondition(r)
+        rz_new = _vdot(r, z)
+        d = z + (rz_new / rz) * d
+        return x, r, d, rz_new, it + 1
+
+    x, r, _, _, it = jax.lax.while_loop(cond, body, (x, r, z, rz, jnp.int32(0)))
+    return x, it
+
+
+# ----------------------------------------------------------------------------
+# Public factory
+# ----------------------------------------------------------------------------
+
+
+def fcm_solver(
+    box_length: float,
+    n_grid: int | None = None,
+    *,
+    radii_kinds=(1.0,),
+    tol: float = 1e-6,
+    viscosity: float = 1.0,
+    stresslet_tol: float = 1e-6,
+    max_iterations: int = 200,
+    fold_strain: bool = True,
+) -> FCMSolver:
+    """Build the FCM far-field functions for a cubic Lees-Edwards box.
+
+    Args:
+      box_length: box side L (length, a1 units inside the simulator).
+      n_grid: grid points per side; None: ``grid_for_accuracy(min(radii_kinds),
+        box_length, tol)``.
+      radii_kinds: the particle radii that will be used (sets the window for the
+        largest; radii passed later must not exceed max(radii_kinds), and the
+        grid resolves min(radii_kinds)).
+      tol: Gaussian accuracy target: the window truncation radius and, when
+        n_grid is None, the grid spacing.
+      viscosity: eta (eta0 = 1 inside the simulator).
+      stresslet_tol: target of FCMInfo.residual for the rigidity iteration.
+      max_iterations: cap on conjugate-gradient iterations (static).
+      fold_strain: fold the strain offset to [-1/2, 1/2) (keep True; False only
+        to test that the oblique grid of s and of s + 1 describe the same flow).
+    Returns:
+      FCMSolver of jitted pure functions.
+    Raises:
+      ValueError: non-positive sizes, float32 mode, a Gaussian window wider than
+        the box (minimum image would fail), or an unusable grid.
+    """
+    if not jax.config.read("jax_enable_x64"):
+        raise ValueError("jaxsusp.fcm needs float64: jax.config.update('jax_enable_x64', True)")
+    radii_kinds = tuple(float(a) for a in np.atleast_1d(radii_kinds))
+    if box_length <= 0 or viscosity <= 0 or min(radii_kinds) <= 0:
+        raise ValueError(
+            f"box_length, viscosity and radii must be positive, got {box_length}, "
+            f"{viscosity}, {radii_kinds}")
+    _validate_tolerance(tol)
+    _validate_tolerance(stresslet_tol)
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
+    a_min, a_max = min(radii_kinds), max(radii_kinds)
+    if n_grid is None:
+        n_grid = grid_for_accuracy(a_min, box_length, tol)
+    if int(n_grid) != n_grid or n_grid < 8:
+        raise ValueError(f"n_grid must be an integer >= 8, got {n_grid}")
+    n_grid = int(n_grid)
+    h = box_length / n_grid
+    half_width = support_half_width(a_max, h, tol)
+    # A window of P <= n nodes holds each node once, at its per-axis minimum
+    # image offset (|offset| <= p h < L/2).
+    if 2 * half_width + 1 > n_grid:
+        raise ValueError(
+            f"Gaussian window of {2 * half_width + 1} nodes per side does not fit "
+            f"n_grid = {n_grid} (box L = {box_length}): use a larger box or a "
+            f"looser tol")
+    grid = FCMGrid(float(box_length), n_grid, half_width, float(viscosity),
+                   (a_min, a_max), bool(fold_strain))
+    strain, stencil, spread_st, interpolate_st, stokes_s = _make_operators(grid)
+    eta = grid.viscosity
+
+    def spread(positions, radii, forces, torques, stresslets, strain_offset):
+        s = strain(strain_offset)
+        return spread_st(stencil(positions, radii, s), forces, torques, stresslets)
+
+    def stokes(force_density, strain_offset):
+        return stokes_s(force_density, strain(strain_offset))
+
+    def interpolate(velocity_field, positions, radii, strain_offset):
+        s = strain(strain_offset)
+        return interpolate_st(stencil(positions, radii, s), velocity_field)
+
+    def apply(positions, radii, forces, torques, stresslets, strain_offset):
+        s = strain(strain_offset)
+        st = stencil(positions, radii, s)
+        return interpolate_st(st, stokes_s(spread_st(st, forces, torques, stresslets), s))
+
+    def mobility(positions, radii, forces, torques, strain_offset,
+                 velocity_gradient=None, stresslet_guess=None):
+        s = strain(strain_offset)
+        st = stencil(positions, radii, s)
+        zeros3 = jnp.zeros_like(forces)
+        if torques is None:
+            torques = zeros3
+        if velocity_gradient is None:
+            velocity_gradient = jnp.zeros((3, 3), dtype=forces.dtype)
+        e_inf = _traceless_symmetric(velocity_gradient)
+        omega_inf = 0.5 * jnp.einsum("ijk,kj->i", _EPS, velocity_gradient)
+        s0 = (jnp.zeros((forces.shape[0], 3, 3), dtype=forces.dtype)
+              if stresslet_guess is None else _traceless_symmetric(stresslet_guess))
+
+        def round_trip(f, t, stress):
+            return interpolate_st(st, stokes_s(spread_st(st, f, t, stress), s))
+
+        # Strain rate left on the particles by the guess: the CG right-hand side.
+        _, _, e0 = round_trip(forces, torques, s0)
+        rhs = _traceless_symmetric(e_inf[None] + e0)
+        # Natural strain-rate scale: the ambient strain and the surface strain
+        # rates F/(6 pi eta a^2), T/(8 pi eta a^3) of each particle (and the
+        # right-hand side itself, for a guess with no forcing). The residual is
+        # reported relative to it, so a right-hand side that vanishes by
+        # symmetry (one sphere in a cubic box) is not chased into rounding.
+        scale2 = (forces.shape[0] * _vdot(e_inf, e_inf)
+                  + jnp.sum(forces**2 / (6.0 * math.pi * eta * radii[:, None] ** 2) ** 2)
+                  + jnp.sum(torques**2 / (8.0 * math.pi * eta * radii[:, None] ** 3) ** 2)
+                  + _vdot(rhs, rhs))
+        scale = jnp.sqrt(scale2)
+
+        def m_ss(stress):  # S -> -E(S): the symmetric positive-definite block
+            return -_traceless_symmetric(round_trip(zeros3, zeros3, stress)[2])
+
+        # Isolated-sphere inverse, (20/3) pi eta a^3: exact for a dilute phase.
+        einstein = (20.0 / 3.0) * math.pi * eta * radii**3
+
+        def precondition(r):
+            return einstein[:, None, None] * r
+
+        # Relative stop (so tangent solves under jax.jvp are accurate), with an
+        # absolute floor well below tol * scale for a symmetry-cancelled b.
+        floor = 1e-3 * stresslet_tol * scale
+
+        def solve(matvec, b):
+            return _pcg(matvec, b, precondition, stresslet_tol, floor, max_iterations)
+
+        correction, iterations = jax.lax.custom_linear_solve(
+            m_ss, rhs, solve, symmetric=True, has_aux=True)
+        stresslets = s0 + correction
+        u, omega, e_final = round_trip(forces, torques, stresslets)
+        left = _traceless_symmetric(e_inf[None] + e_final)
+        safe_scale = jnp.where(scale > 0, scale, 1.0)
+        residual = jnp.where(scale > 0, jnp.sqrt(_vdot(left, left)) / safe_scale, 0.0)
+        info = FCMInfo(iterations=iterations,
+                       residual=jax.lax.stop_gradient(residual),
+                       converged=iterations < max_iterations,
+                       fft_round_trips=iterations + 2)
+        velocity = u + positions @ velocity_gradient.T
+        angular_velocity = omega + omega_inf[None]
+        return FCMResult(velocity, angular_velocity, stresslets, info)
+
+    return FCMSolver(
+        spread=jax.jit(spread),
+        stokes=jax.jit(stokes),
+        interpolate=jax.jit(interpolate),
+        apply=jax.jit(apply),
+        mobility=jax.jit(mobility),
+        grid=grid,
+    )
+
+
+def periodic_self_mobility(a: float, box_length: float, n_grid: int, *,
+                           tol: float = 1e-8, viscosity: float = 1.0):
+    """Self mobilities of one FCM sphere in a periodic cube, over their Stokes values.
+
+    Returns (mu_t 6 pi eta a, mu_r 8 pi eta a^3) (dimensionless), the diagonal
+    of the 3x3 blocks averaged over the three axes. For a Gaussian monopole the
+    periodic lattice gives exactly (to exp(-L^2 / 4 sigma^2))
+    mu_t 6 pi eta a = 1 - 2.837297 a/L + 4 (a/L)^3 and
+    mu_r 8 pi eta a^3 = 1 - (4 pi / 3) (a/L)^3 (see tests/test_fcm.py);
+    the distance to those is the grid error.
+    """
+    solver = fcm_solver(box_length, n_grid, radii_kinds=(a,), tol=tol,
+                        viscosity=viscosity, stresslet_tol=1e-10)
+    # An off-node centre, so the value is not flattered by grid symmetry.
+    position = jnp.full((1, 3), 0.5 * box_length) + jnp.array([[0.31, 0.17, 0.23]]) * solver.grid.h
+    radii = jnp.array([a])
+    eye = jnp.eye(3)[:, None, :]
+    zero = jnp.zeros((1, 3))
+    mu_t = sum(solver.mobility(position, radii, eye[i], zero, 0.0).velocity[0, i]
+               for i in range(3)) / 3.0
+    mu_r = sum(solver.mobility(position, radii, zero, eye[i], 0.0).angular_velocity[0, i]
+               for i in range(3)) / 3.0
+    return (float(mu_t * 6.0 * math.pi * viscosity * a),
+            float(mu_r * 8.0 * math.pi * viscosity * a**3))
+
+
+def stresslet_stress(stresslets, box_volume):
+    """Particle-phase stress (1/V) sum_i S_i (3, 3), stress units (Batchelor 1970).
+
+    The bulk stress is 2 eta E_inf + this (plus contact stresslets elsewhere)."""
+    return jnp.sum(stresslets, axis=0) / box_volume

@@ -1,0 +1,141 @@
+"""Near-field hydrodynamics: Stokes drag plus pairwise lubrication, in resistance form.
+
+Unknowns per particle (DESIGN.md, "The velocity solve"): the disturbance
+velocity V_i = (U_i - U_inf(x_i), Omega_i - Omega_inf), (N, 6), with
+U_inf = gammadot y e_x, Omega_inf = -gammadot/2 e_z, E_inf = gammadot E_hat,
+E_hat = (e_x e_y + e_y e_x)/2. Hydrodynamic force/torque and stresslet:
+
+    F_h = -R_FU V + gammadot R_FE : E_hat,    S_h = -R_SU V + gammadot R_SE : E_hat.
+
+R_FU = isolated-sphere drag (6 pi eta a, 8 pi eta a^3) + the sum of pair
+lubrication blocks (jaxsusp.lubrication); it is symmetric positive definite and
+applied matrix-free over the neighbour pairs. The isolated sphere adds the
+Einstein stresslet (20/3) pi eta a^3 E_inf and no force.
+
+A scene without lubrication traces none of the pair terms: drag is diagonal and
+the solve is a division.
+
+Units: a1 = 1, eta0 = 1 (forces in eta0 a1^2 gammadot when gammadot = 1).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["E_HAT", "OMEGA_HAT", "NearField", "NearFieldModel", "near_field_model"]
+
+#: Rate of strain of unit simple shear u = y e_x.
+E_HAT = jnp.array([[0.0, 0.5, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+#: Ambient rotation rate of unit simple shear (half the vorticity).
+OMEGA_HAT = jnp.array([0.0, 0.0, -0.5])
+
+
+class NearField(NamedTuple):
+    """Pair resistance of the current configuration (P listed pairs).
+
+    i, j: (P,) particle indices of the pairs.
+    fu: (P, 12, 12) lubrication R_FU blocks on (V_i, V_j), zero for masked pairs.
+    fe: (P, 12) R_FE : E_hat of the pair, forces/torques on (i, j) per unit rate.
+    su: (P, 2, 3, 3, 12) R_SU of the pair: stresslets on (i, j) from (V_i, V_j).
+    se: (P, 2, 3, 3) R_SE : E_hat of the pair per unit rate.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    fu: jax.Array
+    fe: jax.Array
+    su: jax.Array
+    se: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class NearFieldModel:
+    """Resistance operator of one scene (static closures; see near_field_model)."""
+
+    assemble: Callable
+    apply: Callable
+    diagonal_blocks: Callable
+    shear_forcing: Callable
+    stresslets: Callable
+    lubrication: bool
+
+
+def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, eta: float = 1.0):
+    """Factory of the near-field resistance operator (jax-md style closures).
+
+    Args:
+      radii: (N,) particle radii (a1).
+      lubrication: include pair lubrication (trace-time switch).
+      gap_cutoff: lubrication cut-off on the surface gap, in units of the pair's
+        mean radius (a_i + a_j)/2; forms are tapered smoothly to zero there.
+      eta: suspending-fluid viscosity (1 in simulator units).
+    Returns:
+      NearFieldModel with
+        assemble(geom) -> NearField | None
+        apply(nf, V) -> R_FU V, (N, 6)
+        diagonal_blocks(nf) -> (N, 6, 6) blocks for the preconditioner
+        shear_forcing(nf) -> R_FE : E_hat, (N, 6)
+        stresslets(nf, V, gammadot) -> S_h, (N, 3, 3)
+    """
+    radii = jnp.asarray(radii)
+    n = radii.shape[0]
+    drag = jnp.concatenate(
+        [jnp.repeat((6 * jnp.pi * eta * radii)[:, None], 3, 1), jnp.repeat((8 * jnp.pi * eta * radii**3)[:, None], 3, 1)],
+        axis=1,
+    )
+    einstein = (20.0 / 3.0) * jnp.pi * eta * radii**3
+
+    if lubrication:
+        from . import lubrication as _lub
+
+    def assemble(geom):
+        if not lubrication:
+            return None
+        pr = _lub.pair_resistance(geom.r, geom.a_i, geom.a_j, eta=eta, cutoff=gap_cutoff)
+        m = geom.mask.astype(geom.r.dtype)
+        fe = jnp.einsum("pkab,ab->pk", pr.fe, E_HAT)
+        se = jnp.einsum("pqcdab,ab->pqcd", pr.se, E_HAT)
+        return NearField(
+            i=geom.i,
+            j=geom.j,
+            fu=pr.fu * m[:, None, None],
+            fe=fe * m[:, None],
+            su=pr.su * m[:, None, None, None, None],
+            se=se * m[:, None, None, None],
+        )
+
+    def _gather(nf, V):
+        return jnp.concatenate([V[nf.i], V[nf.j]], axis=1)
+
+    def _scatter(nf, fp):
+        out = jnp.zeros((n, 6), fp.dtype)
+        return out.at[nf.i].add(fp[:, :6]).at[nf.j].add(fp[:, 6:])
+
+    def apply(nf, V):
+        out = drag * V
+        if nf is None:
+            return out
+        return out + _scatter(nf, jnp.einsum("pkl,pl->pk", nf.fu, _gather(nf, V)))
+
+    def diagonal_blocks(nf):
+        diag = jax.vmap(jnp.diag)(drag)
+        if nf is None:
+            return diag
+        return diag.at[nf.i].add(nf.fu[:, :6, :6]).at[nf.j].add(nf.fu[:, 6:, 6:])
+
+    def shear_forcing(nf):
+        if nf is None:
+            return jnp.zeros((n, 6), radii.dtype)
+        return _scatter(nf, nf.fe)
+
+    def stresslets(nf, V, gammadot):
+        s = gammadot * einstein[:, None, None] * E_HAT
+        if nf is None:
+            return s
+        sp = -jnp.einsum("pqcdl,pl->pqcd", nf.su, _gather(nf, V)) + gammadot * nf.se
+        return s.at[nf.i].add(sp[:, 0]).at[nf.j].add(sp[:, 1])
+
+    return NearFieldModel(assemble, apply, diagonal_blocks, shear_forcing, stresslets, lubrication)

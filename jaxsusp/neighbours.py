@@ -1,0 +1,238 @@
+"""Lees-Edwards sheared periodic box and jax-md neighbour lists of particle pairs.
+
+Positions are stored in *fractional* coordinates u in [0, 1)^3 of the sheared
+lattice with box matrix (jax-md's upper-triangular convention, x = B u)
+
+    B(s) = [[L, s L, 0],
+            [0,   L, 0],
+            [0,   0, L]],
+
+s the Lees-Edwards offset (strain of the box, folded to [-1/2, 1/2)). With
+x = B u and dB/dt = gammadot L e_x e_y, dx/dt = B du/dt + gammadot y e_x, so
+fractional coordinates advance with the *disturbance* velocity V = U - U_inf
+only: du/dt = B^-1 V. The affine shear flow is carried by the box.
+
+Folding (s -> s - k, u_x -> u_x + k u_y mod 1, k = round(s)) maps the lattice
+onto itself; Cartesian positions are unchanged. Without it jax-md loses pairs
+beyond s ~ 2 (DESIGN.md).
+
+Traps handled here (DESIGN.md, jax-md 0.2.29):
+- the list is allocated with the most tilted box (s = 1/2), so that cells are
+  large enough for every tilt; a list allocated at s = 0 silently loses pairs at
+  s >= 0.5 (sets ``cell_size_too_small``, not ``did_buffer_overflow``);
+- the malformed-box error bit is inverted in 0.2.29, so only the overflow and
+  cell-size bits are checked (:func:`list_errors`);
+- jax-md rebuilds only on fractional displacement, but the tilt moves pairs
+  relative to each other too: a rebuild is forced when the strain since the last
+  build could have moved a pair by more than the skin (:func:`update`).
+
+Pairs are in jax-md's ``OrderedSparse`` format: ``idx`` (2, P) with
+``idx[0] < idx[1]`` and padding entries equal to N.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition, space
+
+__all__ = [
+    "box_matrix",
+    "fold_strain",
+    "to_cartesian",
+    "PairGeometry",
+    "pair_geometry",
+    "NeighbourFns",
+    "neighbour_fns",
+    "list_errors",
+    "remap_pair_data",
+]
+
+
+def fold_strain(offset, u):
+    """Fold a Lees-Edwards offset into [-1/2, 1/2) and remap fractional positions.
+
+    Args:
+      offset: scalar box offset s (strain of the box).
+      u: (N, 3) fractional positions.
+    Returns:
+      (s_folded, u_folded): the same Cartesian configuration on the same lattice.
+    """
+    k = jnp.floor(offset + 0.5)  # not round(): half-to-even would leave s = 1/2
+    s = offset - k
+    ux = jnp.mod(u[:, 0] + k * u[:, 1], 1.0)
+    return s, u.at[:, 0].set(ux)
+
+
+def box_matrix(box_length, offset):
+    """(3, 3) sheared box matrix B(s) (x = B u), upper triangular."""
+    L = box_length
+    z = jnp.zeros_like(jnp.asarray(offset, dtype=float))
+    return jnp.array([[L + z, offset * L, z], [z, L + z, z], [z, z, L + z]])
+
+
+def to_cartesian(u, box_length, offset):
+    """Cartesian positions (N, 3), a1 units, of fractional positions u (N, 3)."""
+    return u @ box_matrix(box_length, offset).T
+
+
+class PairGeometry(NamedTuple):
+    """Geometry of the listed pairs (P pairs, padding included).
+
+    Attributes:
+      i, j: (P,) particle indices (i < j; padding pairs point at particle 0 and
+        carry ``mask = False``).
+      r: (P, 3) minimum-image vector x_j - x_i (a1).
+      dist: (P,) |r|.
+      n: (P, 3) unit vector from i to j.
+      gap: (P,) surface gap s = |r| - a_i - a_j (a1).
+      a_i, a_j: (P,) radii.
+      mask: (P,) True for real pairs within the lubrication/contact range.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    r: jax.Array
+    dist: jax.Array
+    n: jax.Array
+    gap: jax.Array
+    a_i: jax.Array
+    a_j: jax.Array
+    mask: jax.Array
+
+
+def pair_geometry(u, radii, idx, box_length, offset, gap_cutoff):
+    """Minimum-image pair geometry for the listed pairs.
+
+    Args:
+      u: (N, 3) fractional positions; radii: (N,).
+      idx: (2, P) OrderedSparse pair indices (padding = N).
+      box_length, offset: the sheared box.
+      gap_cutoff: pairs with gap >= gap_cutoff (a1, per pair: may be an array
+        of shape (P,)) are masked out.
+    """
+    n_part = u.shape[0]
+    real = idx[0] < n_part
+    i = jnp.where(real, idx[0], 0)
+    j = jnp.where(real, idx[1], 0)
+    du = u[j] - u[i]
+    du = du - jnp.round(du)
+    # Minimum image on the sheared lattice: the fractional wrap to [-1/2, 1/2)
+    # then one x-image correction, exact for |s| <= 1/2 and pairs closer than L/2.
+    r = du @ box_matrix(box_length, offset).T
+    r = r.at[:, 0].add(-box_length * jnp.round(r[:, 0] / box_length))
+    # Padding pairs (i = j = 0) get a dummy unit separation so that norms and
+    # their gradients stay finite (double-where: mask the input, then the output).
+    r_safe = jnp.where(real[:, None], r, jnp.array([4.0 * box_length, 0.0, 0.0]))
+    dist = jnp.sqrt(jnp.sum(r_safe**2, axis=-1))
+    n = r_safe / dist[:, None]
+    a_i, a_j = radii[i], radii[j]
+    gap = dist - a_i - a_j
+    mask = real & (gap < gap_cutoff)
+    return PairGeometry(i, j, r_safe, dist, n, gap, a_i, a_j, mask)
+
+
+@dataclasses.dataclass(frozen=True)
+class NeighbourFns:
+    """Neighbour-list functions for one box (static: closures and sizes).
+
+    allocate(u, offset) -> NeighborList      (outside jit; allocates capacity)
+    update(u, offset, nbrs, strain_since_build) -> NeighborList  (jit-safe)
+    """
+
+    allocate: Callable
+    update: Callable
+    r_cutoff: float
+    skin: float
+    box_length: float
+
+
+def neighbour_fns(box_length, r_cutoff, skin=0.4, capacity_multiplier=1.5):
+    """jax-md OrderedSparse neighbour lists on the Lees-Edwards box.
+
+    Args:
+      box_length: L (a1).
+      r_cutoff: centre-to-centre interaction range (a1): a_max_pair + gap cutoff.
+      skin: extra shell (a1); the list is rebuilt once particles may have moved
+        by skin/2 (fractional motion plus the relative motion due to the tilt).
+      capacity_multiplier: jax-md's head-room on the pair buffer.
+    """
+    tilted = box_matrix(box_length, 0.5)
+    displacement, _ = space.periodic_general(tilted, fractional_coordinates=True)
+    neighbor_fn = partition.neighbor_list(
+        displacement,
+        tilted,
+        r_cutoff,
+        dr_threshold=skin,
+        capacity_multiplier=capacity_multiplier,
+        fractional_coordinates=True,
+        format=partition.OrderedSparse,
+    )
+
+    def _update(u, offset, nbrs, force):
+        # jax-md rebuilds when a particle moved by more than skin/2 from the
+        # reference positions: moving the reference forces a rebuild.
+        ref = jnp.where(force, jnp.mod(nbrs.reference_position + 0.5, 1.0), nbrs.reference_position)
+        nbrs = dataclasses.replace(nbrs, reference_position=ref)
+        return neighbor_fn.update(u, nbrs, box=box_matrix(box_length, offset))
+
+    def allocate(u, offset, extra_capacity=0):
+        # Allocate with the most tilted box (the cell size then fits every tilt),
+        # then rebuild the pairs at the actual tilt.
+        nbrs = neighbor_fn.allocate(u, box=tilted, extra_capacity=extra_capacity)
+        return _update(u, offset, nbrs, True)
+
+    def update(u, offset, nbrs, strain_since_build):
+        # Relative displacement of two particles a distance r_cutoff + skin apart
+        # due to a tilt change ds is at most ds (r_cutoff + skin): rebuild before
+        # it eats half the skin.
+        return _update(u, offset, nbrs, jnp.abs(strain_since_build) * (r_cutoff + skin) > 0.5 * skin)
+
+    return NeighbourFns(allocate, update, float(r_cutoff), float(skin), float(box_length))
+
+
+def list_errors(nbrs) -> dict:
+    """Host-side check of the traced error bits that matter (call outside jit).
+
+    Returns a dict of booleans: ``overflow`` (pair or cell buffer too small:
+    reallocate) and ``cell_size_too_small``. The malformed-box bit is ignored:
+    it is inverted in jax-md 0.2.29.
+    """
+    code = int(np.asarray(nbrs.error.code))
+    pec = partition.PartitionErrorCode
+    return {
+        "overflow": bool(code & (pec.NEIGHBOR_LIST_OVERFLOW | pec.CELL_LIST_OVERFLOW)),
+        "cell_size_too_small": bool(code & pec.CELL_SIZE_TOO_SMALL),
+    }
+
+
+def remap_pair_data(old_idx, new_idx, data, n_particles):
+    """Carry per-pair data across a neighbour-list rebuild, keyed by the pair.
+
+    Tangential contact history must follow the particle pair, not the slot in
+    the list. Keys are i * N + j; a pair not present before gets zeros.
+
+    Args:
+      old_idx, new_idx: (2, P_old), (2, P_new) OrderedSparse pair indices.
+      data: (P_old, ...) per-pair values aligned with old_idx.
+    Returns:
+      (P_new, ...) values aligned with new_idx.
+    """
+    n = n_particles
+    big = n * n + 1
+
+    def keys(idx):
+        real = idx[0] < n
+        return jnp.where(real, idx[0].astype(jnp.int64 if jax.config.jax_enable_x64 else jnp.int32) * n + idx[1], big)
+
+    k_old, k_new = keys(old_idx), keys(new_idx)
+    order = jnp.argsort(k_old)
+    sorted_keys = k_old[order]
+    pos = jnp.clip(jnp.searchsorted(sorted_keys, k_new), 0, k_old.shape[0] - 1)
+    found = (sorted_keys[pos] == k_new) & (k_new < big)
+    picked = data[order[pos]]
+    shape = (-1,) + (1,) * (data.ndim - 1)
+    return jnp.where(found.reshape(shape), picked, jnp.zeros_like(picked))

@@ -1,0 +1,542 @@
+"""Scene: the immutable configuration of one simulation (Lobry et al. 2019, Table 2).
+
+A :class:`Scene` is a frozen, hashable dataclass. It is passed as a *static*
+argument to jitted functions, so every field is a Python float, int, str, bool,
+tuple or None, and the physics flags decide at trace time what is traced at all
+(DESIGN.md: "what it does not need is neither traced nor computed").
+
+Units (simulator units, DESIGN.md): length a1 = 1 (small radius), viscosity
+eta0 = 1.
+
+* Rate control (``control = "rate"``): time unit 1/gammadot, so gammadot = 1,
+  force unit eta0 a1^2 gammadot and stress unit eta0 gammadot. The reduced shear
+  rate Gamma = 6 pi eta0 a1^2 gammadot / Lc (eq. 2.12) then fixes the critical
+  load, ``lc = 6 pi / Gamma``, and the contact stress scale
+  Sigma_c = Lc / (6 pi a1^2) = 1 / Gamma (eq. 3.5).
+* Stress control (``control = "stress"``): the shear rate is an unknown, so the
+  time unit t0 is chosen with Lc = 6 pi eta0 a1^2 / t0, i.e. ``lc = 6 pi``,
+  Sigma_c = 1 and the imposed shear stress Sigma_12 equals the reduced stress
+  ``reduced_stress`` = Sigma_12 / Sigma_c = eta_S Gamma (eq. 3.3). In these
+  units the instantaneous shear rate *is* the reduced shear rate Gamma.
+
+Geometry: bidisperse spheres a1 = 1 and a2 = ``size_ratio``; ``small_fraction``
+is the part of phi carried by the small spheres (1/2 in the paper: equal volume
+fractions). Give exactly one of ``n_particles`` or ``box_length``:
+
+* ``n_particles``: counts n_small = round(N w), w = f R^3 / (f R^3 + 1 - f), and
+  L = (V_particles / phi)^(1/3), so phi is exact;
+* ``box_length``: counts rounded from the requested L, then L adjusted (by less
+  than a few 1e-3 relative for a few hundred particles) so that phi is exact;
+  the adjustment is logged (logger ``jaxsusp.scene``) and shown by
+  :meth:`Scene.describe`.
+
+After construction both ``n_particles`` and ``box_length`` hold the resolved
+values; ``sized_by`` records which one was given (it is what :meth:`to_dict`
+writes back and what :meth:`replace` keeps). Use :meth:`Scene.replace`, not
+``dataclasses.replace``, to change the sizing input.
+
+Friction: the field ``mu`` is the friction-law spec, a tuple
+``("constant", mu)`` or ``("brizmer", mu_inf, exponent)`` (eq. 2.11; ``("brizmer",)``
+means the paper's 0.27, 0.35); a bare number is shorthand for a constant law.
+The boolean ``friction`` is the physics flag (tangential forces traced or not).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import numbers
+import tomllib
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = [
+    "Scene",
+    "PHI_RCP",
+    "PHI_MAX",
+    "FRICTION_LAWS",
+]
+
+_log = logging.getLogger(__name__)
+
+#: Random close packing of the 1:1.4 bidisperse mixture (~0.64): no scene at or above it.
+PHI_RCP = 0.64
+#: Largest phi the packer (:func:`jaxsusp.packing.random_packing`) is documented to
+#: reach with its default gap margin (it converges up to ~0.62 at N = 200-3000).
+PHI_MAX = 0.60
+
+#: Friction-law kinds and the names of their parameters (in spec order).
+FRICTION_LAWS = {
+    "constant": ("mu",),
+    "brizmer": ("mu_inf", "exponent"),
+}
+_BRIZMER_PAPER = (0.27, 0.35)  # eq. 2.11 (Brizmer et al. 2007)
+
+_CONTROLS = ("rate", "stress")
+_INTEGRATORS = ("euler", "adaptive")
+_SIZED_BY = ("n_particles", "box_length")
+
+
+def _sphere_volume(a):
+    return 4.0 / 3.0 * math.pi * a**3
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Configuration of one simulation; see the module docstring for units.
+
+    Attributes (lengths in a1, strains dimensionless):
+      phi: total solid volume fraction, 0 < phi <= PHI_MAX.
+      n_particles: total number of particles N (>= 2); or derived from box_length.
+      box_length: cubic box edge L (a1); or derived from n_particles.
+      size_ratio: a2 / a1 >= 1 (1.4 in the paper).
+      small_fraction: fraction of phi carried by the small spheres, in [0, 1].
+      hr: asperity height (roughness), contact when the gap s < hr (5e-3).
+      delta_c_over_hr: critical asperity deflection delta_c / hr, in (0, 0.8)
+        (5e-2 in the paper; the wall of eq. 2.8's extension sits at 0.8 hr).
+      nu: Poisson ratio of the asperities, in (-1, 1/2) (0.4); beta = 0.174 + 0.08 nu.
+      mu: friction-law spec, ("constant", mu) or ("brizmer", mu_inf, exponent); required
+        when friction is True.
+      control: "rate" (imposed Gamma) or "stress" (imposed Sigma_12 / Sigma_c).
+      reduced_shear_rate: Gamma of eq. 2.12, required iff control == "rate".
+      reduced_stress: eta_S Gamma = Sigma_12 / Sigma_c (eq. 3.3), required iff
+        control == "stress".
+      lubrication, contact, friction, far_field: physics flags (trace-time
+        switches). friction requires contact.
+      lubrication_cutoff: lubrication acts for gaps below this, in units of the
+        pair mean radius (a_i + a_j)/2 (0.5).
+      integrator: "euler" (fixed step) or "adaptive" (diffrax).
+      dt: fixed step in strain units; None = automatic from the stiffness bound.
+      rtol, atol: tolerances of the adaptive integrator.
+      strain: total strain of the run.
+      output_every, checkpoint_every, snapshot_every: intervals in strain.
+      seed: integer seed (initial packing and any randomness), 0 <= seed < 2^63.
+      sized_by: "n_particles" or "box_length", set at construction (leave empty).
+      n_small, n_large: derived particle counts.
+    """
+
+    phi: float
+    n_particles: int | None = None
+    box_length: float | None = None
+    size_ratio: float = 1.4
+    small_fraction: float = 0.5
+    hr: float = 5e-3
+    delta_c_over_hr: float = 5e-2
+    nu: float = 0.4
+    mu: tuple | None = None
+    control: str = "rate"
+    reduced_shear_rate: float | None = None
+    reduced_stress: float | None = None
+    lubrication: bool = True
+    contact: bool = True
+    friction: bool = True
+    far_field: bool = False
+    lubrication_cutoff: float = 0.5
+    integrator: str = "euler"
+    dt: float | None = None
+    rtol: float = 1e-4
+    atol: float = 1e-8
+    strain: float = 1.0
+    output_every: float = 0.01
+    checkpoint_every: float = 1.0
+    snapshot_every: float = 1.0
+    seed: int = 0
+    sized_by: str = dataclasses.field(default="", repr=False)
+    n_small: int = dataclasses.field(init=False)
+    n_large: int = dataclasses.field(init=False)
+
+    # ------------------------------------------------------------------ build
+    def __post_init__(self):
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+
+        for name in ("phi", "size_ratio", "small_fraction", "hr", "delta_c_over_hr", "nu",
+                     "lubrication_cutoff", "rtol", "atol", "strain", "output_every",
+                     "checkpoint_every", "snapshot_every"):
+            set_(name, _as_float(name, getattr(self, name)))
+        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt"):
+            value = getattr(self, name)
+            set_(name, None if value is None else _as_float(name, value))
+        for name in ("lubrication", "contact", "friction", "far_field"):
+            set_(name, _as_bool(name, getattr(self, name)))
+        for name in ("control", "integrator", "sized_by"):
+            value = getattr(self, name)
+            if not isinstance(value, str):
+                raise ValueError(f"Scene.{name} must be a string, got {value!r}")
+        set_("seed", _as_int("seed", self.seed))
+        if self.n_particles is not None:
+            set_("n_particles", _as_int("n_particles", self.n_particles))
+        set_("mu", _normalise_friction_spec(self.mu))
+
+        self._validate_scalars()
+        self._resolve_size()
+        self._validate_geometry()
+
+    def _validate_scalars(self):
+        if not 0.0 < self.phi < PHI_RCP:
+            raise ValueError(
+                f"Scene.phi = {self.phi} must lie in (0, {PHI_RCP})"
+                + (": phi above random close packing" if self.phi >= PHI_RCP else ""))
+        if self.phi > PHI_MAX:
+            raise ValueError(
+                f"Scene.phi = {self.phi}: phi above random close packing as reached by the "
+                f"packer (documented maximum PHI_MAX = {PHI_MAX}); jaxsusp.packing cannot build "
+                "an overlap-free initial state there")
+        if not self.size_ratio >= 1.0:
+            raise ValueError(
+                f"Scene.size_ratio = {self.size_ratio} must be >= 1 (a1 = 1 is the SMALL radius, "
+                "a2 = size_ratio; zero or negative radii are meaningless)")
+        if not 0.0 <= self.small_fraction <= 1.0:
+            raise ValueError(f"Scene.small_fraction = {self.small_fraction} must lie in [0, 1]")
+        if not self.hr > 0.0:
+            raise ValueError(f"Scene.hr = {self.hr} (roughness, a1) must be > 0")
+        if not self.hr < 0.5:
+            raise ValueError(f"Scene.hr = {self.hr} (roughness, a1) must be < 0.5 (asperities "
+                             "much smaller than the particles)")
+        if not 0.0 < self.delta_c_over_hr < 0.8:
+            raise ValueError(
+                f"Scene.delta_c_over_hr = {self.delta_c_over_hr} must lie in (0, 0.8): the "
+                "asperity wall sits at delta = 0.8 hr")
+        if not -1.0 < self.nu < 0.5:
+            raise ValueError(f"Scene.nu = {self.nu} (Poisson ratio) must lie in (-1, 0.5)")
+        if self.control not in _CONTROLS:
+            raise ValueError(f"Scene.control = {self.control!r} must be one of {_CONTROLS}")
+        if self.control == "rate":
+            if self.reduced_shear_rate is None:
+                raise ValueError("Scene.control = 'rate' needs reduced_shear_rate (Gamma, eq. 2.12)")
+            if self.reduced_stress is not None:
+                raise ValueError("Scene.reduced_stress is given but control = 'rate'; "
+                                 "give reduced_shear_rate only, or set control = 'stress'")
+            if not self.reduced_shear_rate > 0.0:
+                raise ValueError(f"Scene.reduced_shear_rate = {self.reduced_shear_rate} must be > 0")
+        else:
+            if self.reduced_stress is None:
+                raise ValueError("Scene.control = 'stress' needs reduced_stress "
+                                 "(eta_S Gamma = Sigma_12 / Sigma_c, eq. 3.3)")
+            if self.reduced_shear_rate is not None:
+                raise ValueError("Scene.reduced_shear_rate is given but control = 'stress'; "
+                                 "give reduced_stress only, or set control = 'rate'")
+            if not self.reduced_stress > 0.0:
+                raise ValueError(f"Scene.reduced_stress = {self.reduced_stress} must be > 0")
+        if self.friction and not self.contact:
+            raise ValueError("Scene.friction = True requires contact = True (friction acts at contacts)")
+        if self.friction and self.mu is None:
+            raise ValueError("Scene.friction = True but Scene.mu (the friction law) is missing; "
+                             "give e.g. mu = ('constant', 1.0) or ('brizmer', 0.27, 0.35)")
+        if not self.lubrication_cutoff > 0.0:
+            raise ValueError(f"Scene.lubrication_cutoff = {self.lubrication_cutoff} must be > 0")
+        if self.integrator not in _INTEGRATORS:
+            raise ValueError(f"Scene.integrator = {self.integrator!r} must be one of {_INTEGRATORS}")
+        for name in ("rtol", "atol", "strain", "output_every", "checkpoint_every", "snapshot_every"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"Scene.{name} = {getattr(self, name)} must be > 0")
+        if self.output_every > self.strain:
+            raise ValueError(f"Scene.output_every = {self.output_every} exceeds the total "
+                             f"strain = {self.strain}: no output would be written")
+        if self.dt is not None:
+            if not self.dt > 0.0:
+                raise ValueError(f"Scene.dt = {self.dt} must be > 0 (or omitted: automatic)")
+            if self.dt > self.output_every:
+                raise ValueError(f"Scene.dt = {self.dt} exceeds output_every = {self.output_every}")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"Scene.seed = {self.seed} must lie in [0, 2^63)")
+
+    def _resolve_size(self):
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+        if self.sized_by == "":
+            given = [name for name in _SIZED_BY if getattr(self, name) is not None]
+            if len(given) != 1:
+                raise ValueError("Scene: give exactly one of n_particles or box_length, got "
+                                 + (" and ".join(given) if given else "neither"))
+            set_("sized_by", given[0])
+        elif self.sized_by not in _SIZED_BY:
+            raise ValueError(f"Scene.sized_by = {self.sized_by!r} must be one of {_SIZED_BY} "
+                             "(or empty: set at construction)")
+        elif getattr(self, self.sized_by) is None:
+            raise ValueError(f"Scene.sized_by = {self.sized_by!r} but {self.sized_by} is None")
+
+        v1, v2 = _sphere_volume(1.0), _sphere_volume(self.size_ratio)
+        f = self.small_fraction
+        if self.sized_by == "n_particles":
+            n = self.n_particles
+            if n < 2:
+                raise ValueError(f"Scene.n_particles = {n} must be >= 2")
+            w = f * self.size_ratio**3 / (f * self.size_ratio**3 + (1.0 - f))  # number fraction
+            n_small = int(round(n * w))
+            n_large = n - n_small
+        else:
+            length = self.box_length
+            if not length > 0.0:
+                raise ValueError(f"Scene.box_length = {length} must be > 0")
+            n_small, n_large = _counts_for_box(length, self.phi, f, v1, v2)
+            if n_small + n_large < 2:
+                raise ValueError(f"Scene.box_length = {length} holds {n_small + n_large} "
+                                 f"particle(s) at phi = {self.phi}; need >= 2")
+        volume = n_small * v1 + n_large * v2
+        exact_length = (volume / self.phi) ** (1.0 / 3.0)
+        if self.sized_by == "box_length" and abs(exact_length - self.box_length) > 1e-12 * exact_length:
+            _log.info("box_length adjusted from %r to %r a1 so that phi = %r is exact with "
+                      "%d small + %d large particles", self.box_length, exact_length, self.phi,
+                      n_small, n_large)
+        set_("n_small", n_small)
+        set_("n_large", n_large)
+        set_("n_particles", n_small + n_large)
+        set_("box_length", float(exact_length))
+
+    def _validate_geometry(self):
+        # Minimum image: a pair interaction (contact and lubrication) must not see two
+        # images of one particle.
+        a2 = self.size_ratio if self.n_large > 0 else 1.0
+        reach = 2.0 * a2 * (1.0 + 0.5 * self.lubrication_cutoff)
+        if not self.box_length > 2.0 * reach:
+            raise ValueError(
+                f"Scene: box_length = {self.box_length:.4g} a1 is too small for the minimum "
+                f"image convention; it must exceed 2 x the pair range {reach:.4g} a1 "
+                "(use more particles)")
+
+    # -------------------------------------------------------------- derived
+    def radii(self) -> np.ndarray:
+        """Particle radii, shape (N,), float64, in a1: n_small ones then n_large size_ratio."""
+        return np.concatenate([np.full(self.n_small, 1.0), np.full(self.n_large, self.size_ratio)])
+
+    @property
+    def lc(self) -> float:
+        """Critical load Lc (eq. 2.4) in simulator force units.
+
+        Rate control: 6 pi / Gamma (force unit eta0 a1^2 gammadot). Stress control:
+        6 pi (time unit chosen so; see the module docstring).
+        """
+        if self.control == "rate":
+            return 6.0 * math.pi / self.reduced_shear_rate
+        return 6.0 * math.pi
+
+    @property
+    def sigma_c(self) -> float:
+        """Contact stress scale Sigma_c = Lc / (6 pi a1^2) (eq. 3.5): 1/Gamma or 1."""
+        return self.lc / (6.0 * math.pi)
+
+    @property
+    def target_stress(self) -> float | None:
+        """Imposed shear stress Sigma_12 (simulator units) under stress control, else None."""
+        if self.control == "stress":
+            return self.reduced_stress * self.sigma_c
+        return None
+
+    @property
+    def delta_c(self) -> float:
+        """Critical asperity deflection delta_c = delta_c_over_hr * hr (a1)."""
+        return self.delta_c_over_hr * self.hr
+
+    @property
+    def volume(self) -> float:
+        """Box volume L^3 (a1^3)."""
+        return self.box_length**3
+
+    @property
+    def actual_small_fraction(self) -> float:
+        """Fraction of phi carried by the small spheres after rounding the counts."""
+        v1 = self.n_small * _sphere_volume(1.0)
+        return v1 / (v1 + self.n_large * _sphere_volume(self.size_ratio))
+
+    def friction_law(self):
+        """The :class:`jaxsusp.friction.FrictionLaw` of the spec ``mu``."""
+        if self.mu is None:
+            raise ValueError("Scene.mu is not set: this scene has no friction law")
+        from jaxsusp import friction as _friction  # lazy: keeps scene import light
+
+        kind, *params = self.mu
+        if kind == "constant":
+            return _friction.constant(params[0])
+        return _friction.brizmer_law(params[0], params[1])
+
+    def describe(self) -> str:
+        """A short human-readable summary, including the derived sizes."""
+        size = (f"N = {self.n_particles} ({self.n_small} small a1 = 1, {self.n_large} large "
+                f"a2 = {self.size_ratio}), L = {self.box_length:.10g} a1")
+        if self.sized_by == "box_length":
+            size += " (counts rounded from the given box, L adjusted so that phi is exact)"
+        drive = (f"Gamma = {self.reduced_shear_rate}" if self.control == "rate"
+                 else f"Sigma12/Sigma_c = {self.reduced_stress}")
+        flags = ", ".join(name for name in ("lubrication", "contact", "friction", "far_field")
+                          if getattr(self, name)) or "none"
+        return (f"Scene: phi = {self.phi}, {size}\n"
+                f"  roughness hr = {self.hr}, delta_c/hr = {self.delta_c_over_hr}, "
+                f"nu = {self.nu}, mu = {self.mu}\n"
+                f"  {self.control} control, {drive}, Lc = {self.lc:.6g}\n"
+                f"  physics: {flags}; integrator {self.integrator}, strain {self.strain}")
+
+    # --------------------------------------------------------- dict / TOML
+    @classmethod
+    def input_keys(cls) -> tuple[str, ...]:
+        """Keys accepted by :meth:`from_dict` (the init fields except ``sized_by``)."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.init and f.name != "sized_by")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scene's inputs: every set field, the size given as it was (n_particles or
+        box_length, not both), None fields left out. ``from_dict(to_dict())`` == self."""
+        out = {}
+        for name in self.input_keys():
+            if name in _SIZED_BY and name != self.sized_by:
+                continue
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Scene":
+        """Build a scene from a flat mapping (e.g. parsed TOML); unknown keys -> ValueError."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"Scene.from_dict expects a mapping, got {type(d).__name__}")
+        valid = cls.input_keys()
+        unknown = sorted(set(d) - set(valid))
+        if unknown:
+            raise ValueError(f"Scene: unknown key(s) {unknown}; valid keys are {list(valid)}")
+        if "phi" not in d:
+            raise ValueError("Scene: missing required key 'phi'")
+        return cls(**dict(d))
+
+    @classmethod
+    def from_toml_string(cls, text: str) -> "Scene":
+        """Parse a flat TOML document (see :meth:`to_toml_string`)."""
+        try:
+            d = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"Scene: invalid TOML: {err}") from err
+        return cls.from_dict(d)
+
+    @classmethod
+    def from_toml(cls, path) -> "Scene":
+        """Read a scene file (flat TOML, keys as :meth:`input_keys`)."""
+        with open(path, "rb") as fh:
+            data = fh.read()
+        try:
+            d = tomllib.loads(data.decode("utf-8"))
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"Scene: invalid TOML in {path}: {err}") from err
+        return cls.from_dict(d)
+
+    def to_toml_string(self) -> str:
+        """Flat TOML of :meth:`to_dict`, floats written exactly (repr); derived sizes as comments."""
+        lines = [f"# jaxsusp scene; derived: n_small = {self.n_small}, n_large = {self.n_large}, "
+                 f"box_length = {self.box_length!r}"]
+        lines += [f"{key} = {_toml_value(value)}" for key, value in self.to_dict().items()]
+        return "\n".join(lines) + "\n"
+
+    def replace(self, **changes) -> "Scene":
+        """A new validated scene with ``changes`` applied.
+
+        Giving n_particles (box_length) alone switches the sizing to it; the other is
+        derived again, as are counts and L after a change of phi or the mixture.
+        """
+        valid = self.input_keys()
+        unknown = sorted(set(changes) - set(valid))
+        if unknown:
+            raise ValueError(f"Scene.replace: unknown field(s) {unknown}; valid are {list(valid)}")
+        base = self.to_dict()
+        if "n_particles" in changes and "box_length" not in changes:
+            base.pop("box_length", None)
+        if "box_length" in changes and "n_particles" not in changes:
+            base.pop("n_particles", None)
+        base.update(changes)
+        return type(self).from_dict(base)
+
+
+# ---------------------------------------------------------------- helpers
+def _counts_for_box(length, phi, f, v1, v2):
+    """Particle counts for a requested box: rounded, unless the box is already exact.
+
+    If L is (to 1e-12) the exact box of some counts within +-2 of the rounded targets
+    (e.g. a scene written by :meth:`Scene.to_dict`), those counts are kept, which
+    makes from_dict(to_dict()) an identity.
+    """
+    solid = phi * length**3
+    target = (f * solid / v1, (1.0 - f) * solid / v2)
+    rounded = tuple(int(round(t)) for t in target)
+    best, best_dist = None, math.inf
+    for ds in range(-2, 3):
+        for dl in range(-2, 3):
+            ns, nl = rounded[0] + ds, rounded[1] + dl
+            if ns < 0 or nl < 0 or ns + nl == 0:
+                continue
+            exact = ((ns * v1 + nl * v2) / phi) ** (1.0 / 3.0)
+            dist = abs(ns - target[0]) + abs(nl - target[1])
+            if abs(exact - length) <= 1e-12 * length and dist < best_dist:
+                best, best_dist = (ns, nl), dist
+    return best if best is not None else rounded
+
+
+def _normalise_friction_spec(spec):
+    if spec is None:
+        return None
+    if isinstance(spec, numbers.Real) and not isinstance(spec, bool):
+        spec = ("constant", spec)
+    if isinstance(spec, (list, tuple)) and len(spec) >= 1 and isinstance(spec[0], str):
+        kind, params = spec[0], list(spec[1:])
+    else:
+        raise ValueError(
+            f"Scene.mu = {spec!r}: expected a friction-law spec such as ('constant', 1.0) or "
+            f"('brizmer', 0.27, 0.35) (known kinds: {list(FRICTION_LAWS)}), or a number")
+    if kind not in FRICTION_LAWS:
+        raise ValueError(f"Scene.mu: unknown friction law kind {kind!r}; "
+                         f"known kinds are {list(FRICTION_LAWS)}")
+    names = FRICTION_LAWS[kind]
+    if kind == "brizmer" and not params:
+        params = list(_BRIZMER_PAPER)
+    if len(params) != len(names):
+        raise ValueError(f"Scene.mu: friction law {kind!r} takes parameters {names}, got "
+                         f"{len(params)} value(s) {params}" + (" (mu missing)" if not params else ""))
+    values = []
+    for name, value in zip(names, params):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"Scene.mu: {kind} parameter {name} must be a number, got {value!r}")
+        value = float(value)
+        if math.isnan(value):
+            raise ValueError(f"Scene.mu: {kind} parameter {name} is NaN")
+        values.append(value)
+    if kind == "constant" and not values[0] >= 0.0:
+        raise ValueError(f"Scene.mu: constant friction coefficient {values[0]} must be >= 0 "
+                         "(inf allowed: no sliding)")
+    if kind == "brizmer":
+        mu_inf, exponent = values
+        if not (0.0 < mu_inf < math.inf):
+            raise ValueError(f"Scene.mu: brizmer mu_inf = {mu_inf} must be finite and > 0")
+        if not 0.0 < exponent < 1.0:
+            raise ValueError(f"Scene.mu: brizmer exponent = {exponent} must lie in (0, 1)")
+    return (kind, *values)
+
+
+def _as_float(name, value) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"Scene.{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"Scene.{name} = {value} must be finite (NaN/inf not allowed)")
+    return value
+
+
+def _as_int(name, value) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"Scene.{name} must be an integer, got {value!r}")
+    return int(value)
+
+
+def _as_bool(name, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"Scene.{name} must be true or false, got {value!r}")
+    return bool(value)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string for plain ASCII names
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")

@@ -1,0 +1,475 @@
+"""The sheared suspension as pure functions: parameters, state, the velocity solve
+and the time steppers (jax-md style factory: :func:`make_simulation`).
+
+Units (DESIGN.md): a1 = 1, eta0 = 1. The force unit is eta0 a1^2 / T for the time
+unit T chosen so that the critical load is Lc = 6 pi / Gamma_T:
+- rate control: T = 1/gammadot, gammadot = 1 and Lc = 6 pi / Gamma (eq 2.12);
+- stress control: T = 6 pi eta0 a1^2 / Lc, i.e. Lc = 6 pi; the imposed shear
+  stress is then the reduced stress eta_S Gamma = Sigma12/Sigma_c (eq 3.3), and
+  the shear rate found each step IS the reduced shear rate Gamma.
+Time integration runs in T; strain = integral of gammadot dt.
+
+Physics per step (inertia-free, F_h + F_c = 0, T_h + T_c = 0, eqs 2.1-2.2):
+  R_FU V = gammadot R_FE : E_hat + F_c(x, Y)
+(hydrodynamics.py) solved by preconditioned CG (solve.py). Stress control
+splits V = gammadot V_1 + V_c (R V_1 = R_FE : E_hat, R V_c = F_c) and picks
+gammadot = (Sigma_target - Sigma_c)/eta_1: two solves per step.
+
+What a Scene leaves out is not traced: without lubrication no pair resistance is
+built (drag only), without contact no contact law is evaluated, without
+friction no tangential spring exists.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import contact as _law
+from . import contact_forces as _cf
+from . import friction as _friction
+from . import hydrodynamics as _hyd
+from . import neighbours as _nb
+from . import solve as _solve
+
+__all__ = ["Params", "SimState", "Evaluation", "ChunkStats", "Simulation", "make_simulation", "OBSERVABLES"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Traced physical parameters (differentiable; the Scene holds the static rest).
+
+    lc: critical load Lc (simulator force units; 6 pi / Gamma under rate control).
+    delta_c: critical asperity overlap (a1).
+    hr: asperity radius / roughness height (a1).
+    nu: Poisson's ratio (enters beta of eq 2.8).
+    friction_law: jaxsusp.friction.FrictionLaw.
+    gammadot: imposed shear rate (rate control; 1 by the unit choice).
+    stress: imposed reduced shear stress Sigma12 (stress control).
+    """
+
+    lc: jax.Array
+    delta_c: jax.Array
+    hr: jax.Array
+    nu: jax.Array
+    friction_law: object
+    gammadot: jax.Array
+    stress: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    Params, data_fields=["lc", "delta_c", "hr", "nu", "friction_law", "gammadot", "stress"], meta_fields=[]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimState:
+    """State of a run (a pytree; N particles, P pair slots of the neighbour list).
+
+    u: (N, 3) fractional positions in [0, 1) on the sheared lattice.
+    offset: () Lees-Edwards box offset s, folded to [-1/2, 1/2).
+    strain: () accumulated strain gamma.
+    time: () time in simulator units T.
+    y: (P, 3) tangential spring displacement of each listed pair (a1),
+       aligned with nbrs.idx; carried across rebuilds by pair key.
+    nbrs: jax-md NeighborList (OrderedSparse).
+    strain_at_build: () strain at the last neighbour rebuild.
+    v_guess: (N, 6) last velocity solution (warm start of CG).
+    """
+
+    u: jax.Array
+    offset: jax.Array
+    strain: jax.Array
+    time: jax.Array
+    y: jax.Array
+    nbrs: object
+    strain_at_build: jax.Array
+    v_guess: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    SimState,
+    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess"],
+    meta_fields=[],
+)
+
+
+#: Names of the per-step observables, each dimensionless (stresses over eta0 gammadot).
+OBSERVABLES = (
+    "eta",
+    "eta_hydro",
+    "eta_contact",
+    "eta_contact_normal",
+    "eta_contact_tangential",
+    "N1",
+    "N2",
+    "N1_hydro",
+    "N2_hydro",
+    "N1_contact",
+    "N2_contact",
+    "mu_mean",
+    "frac_plastic",
+    "contact_number",
+    "sliding_fraction",
+    "gammadot",
+    "reduced_shear_rate",
+    "reduced_stress",
+)
+
+
+#: Observables that are means over the contacts (averaged with contact-count weights).
+PER_CONTACT = ("mu_mean", "frac_plastic", "sliding_fraction")
+
+
+class Evaluation(NamedTuple):
+    """Everything one velocity solve gives (N particles, P pairs).
+
+    v: (N, 6) disturbance velocities; gammadot: () shear rate;
+    contacts: ContactForces or None; geom: PairGeometry;
+    obs: dict name -> () observable (OBSERVABLES);
+    info: dict of solver diagnostics (iterations, residual, converged,
+    min_gap_over_hr, n_contacts, torque_residual).
+    """
+
+    v: jax.Array
+    gammadot: jax.Array
+    contacts: object
+    geom: object
+    obs: dict
+    info: dict
+
+
+class ChunkStats(NamedTuple):
+    """Strain-weighted averages and extremes over one advance() call."""
+
+    mean: dict
+    steps: jax.Array
+    rejected: jax.Array
+    max_iterations: jax.Array
+    max_residual: jax.Array
+    all_converged: jax.Array
+    min_gap_over_hr: jax.Array
+    overflow: jax.Array
+    finite: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Simulation:
+    """Pure functions of one scene (static). Build with :func:`make_simulation`.
+
+    scene: the Scene; radii: (N,) numpy; box_length: L.
+    params: default Params of the scene.
+    init(u) -> SimState: state at zero strain from fractional positions.
+    evaluate(state, params) -> Evaluation.
+    advance(state, params, strain_end) -> (SimState, ChunkStats): jitted,
+      integrates to ``strain_end`` with the scene's integrator.
+    reallocate(state) -> SimState: new neighbour capacity (outside jit).
+    """
+
+    scene: object
+    radii: np.ndarray
+    box_length: float
+    params: Params
+    init: Callable
+    evaluate: Callable
+    advance: Callable
+    reallocate: Callable
+
+
+def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safety: float = 0.3, max_steps: int = 2_000_000):
+    """Build the pure functions of a scene.
+
+    Args:
+      scene: jaxsusp.Scene (static configuration).
+      cg_tol, cg_maxiter: velocity-solve tolerance and cap.
+      dt_safety: fraction of the explicit stability bound used by the
+        automatic step (euler without a fixed dt).
+      max_steps: cap on steps per advance() call (reported, never silent).
+    """
+    radii_np = np.asarray(scene.radii(), dtype=float)
+    radii = jnp.asarray(radii_np)
+    n = radii_np.shape[0]
+    L = float(scene.box_length)
+    volume = L**3
+    lub = bool(scene.lubrication)
+    has_contact = bool(scene.contact)
+    has_friction = bool(scene.friction) and has_contact
+    stress_control = scene.control == "stress"
+    gap_cut_factor = float(scene.lubrication_cutoff)
+    hr0 = float(scene.hr)
+    a_max = float(radii_np.max())
+    # Pairs matter within the lubrication range, or within the asperity range.
+    gap_range = gap_cut_factor * a_max if lub else 2.0 * hr0
+    r_cutoff = 2 * a_max + gap_range
+    skin = 0.3
+    nfns = _nb.neighbour_fns(L, r_cutoff, skin=skin)
+    hydro = _hyd.near_field_model(radii, lubrication=lub, gap_cutoff=gap_cut_factor)
+    fixed_dt = scene.dt
+
+    lc, delta_c = scene.lc, scene.delta_c
+    params = Params(
+        lc=jnp.asarray(lc, float),
+        delta_c=jnp.asarray(delta_c, float),
+        hr=jnp.asarray(hr0, float),
+        nu=jnp.asarray(scene.nu, float),
+        friction_law=scene.friction_law() if scene.mu is not None else _friction.constant(0.0),
+        gammadot=jnp.asarray(1.0),
+        stress=jnp.asarray(scene.target_stress if stress_control else 0.0, float),
+    )
+
+    def geometry(state):
+        geom = _nb.pair_geometry(state.u, radii, state.nbrs.idx, L, state.offset, jnp.inf)
+        if lub:
+            cut = gap_cut_factor * 0.5 * (geom.a_i + geom.a_j)
+        else:
+            cut = 2.0 * hr0
+        return geom._replace(mask=geom.mask & (geom.gap < cut))
+
+    def evaluate(state, p):
+        geom = geometry(state)
+        if has_contact:
+            cf = _cf.contact_forces(geom, state.y, p, friction=has_friction)
+            f_c = _cf.particle_forces(geom, cf, n)
+        else:
+            cf = None
+            f_c = jnp.zeros((n, 6))
+        nf = hydro.assemble(geom)
+        apply = lambda v: hydro.apply(nf, v)
+        precond = _solve.block_jacobi(hydro.diagonal_blocks(nf))
+        f_e = hydro.shear_forcing(nf)
+
+        def solve(b, x0):
+            if not lub:
+                # Diagonal drag: the preconditioner is the exact inverse.
+                return precond(b), _solve.SolveInfo(jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool))
+            return _solve.pcg(apply, b, precond, x0=x0, tol=cg_tol, maxiter=cg_maxiter)
+
+        if stress_control:
+            v1, info1 = solve(f_e, None)
+            vc, info2 = solve(f_c, None)
+            s1 = hydro.stresslets(nf, v1, 1.0)
+            sc_h = hydro.stresslets(nf, vc, 0.0)
+            eta1 = 1.0 + jnp.sum(s1[:, 0, 1]) / volume
+            sig_c = jnp.sum(sc_h[:, 0, 1]) / volume
+            if has_contact:
+                mom_n, mom_t, _ = _cf.contact_stress(geom, cf)
+                sig_c = sig_c + (mom_n[0, 1] + mom_t[0, 1]) / volume
+            gammadot = (p.stress - sig_c) / eta1
+            v = gammadot * v1 + vc
+            iters = info1.iterations + info2.iterations
+            resid = jnp.maximum(info1.residual, info2.residual)
+            conv = info1.converged & info2.converged
+        else:
+            gammadot = p.gammadot
+            v, info = solve(gammadot * f_e + f_c, state.v_guess)
+            iters, resid, conv = info.iterations, info.residual, info.converged
+
+        s_h = hydro.stresslets(nf, v, gammadot)
+        sig_h = jnp.sum(s_h, 0) / volume
+        g = jnp.where(gammadot != 0, gammadot, 1.0)
+        obs = {}
+        obs["eta_hydro"] = 1.0 + sig_h[0, 1] / g
+        obs["N1_hydro"] = (sig_h[0, 0] - sig_h[1, 1]) / g
+        obs["N2_hydro"] = (sig_h[1, 1] - sig_h[2, 2]) / g
+        if has_contact:
+            mom_n, mom_t, mom_a = _cf.contact_stress(geom, cf)
+            sig_cn, sig_ct = mom_n / volume, mom_t / volume
+            sig_c = sig_cn + sig_ct
+            closed = cf.closed
+            n_c = jnp.sum(closed)
+            n_c_safe = jnp.maximum(n_c, 1)
+            obs["mu_mean"] = jnp.sum(jnp.where(closed, cf.mu, 0.0)) / n_c_safe
+            obs["frac_plastic"] = jnp.sum(closed & (cf.fn > p.lc)) / n_c_safe
+            obs["contact_number"] = 2.0 * n_c / n
+            obs["sliding_fraction"] = jnp.sum(cf.sliding) / n_c_safe
+        else:
+            sig_cn = sig_ct = sig_c = jnp.zeros((3, 3))
+            n_c = jnp.zeros((), jnp.int32)
+            for k in ("mu_mean", "frac_plastic", "contact_number", "sliding_fraction"):
+                obs[k] = jnp.zeros(())
+        obs["eta_contact_normal"] = sig_cn[0, 1] / g
+        obs["eta_contact_tangential"] = sig_ct[0, 1] / g
+        obs["eta_contact"] = sig_c[0, 1] / g
+        obs["N1_contact"] = (sig_c[0, 0] - sig_c[1, 1]) / g
+        obs["N2_contact"] = (sig_c[1, 1] - sig_c[2, 2]) / g
+        obs["eta"] = obs["eta_hydro"] + obs["eta_contact"]
+        obs["N1"] = obs["N1_hydro"] + obs["N1_contact"]
+        obs["N2"] = obs["N2_hydro"] + obs["N2_contact"]
+        obs["gammadot"] = gammadot
+        obs["reduced_shear_rate"] = 6 * jnp.pi * gammadot / p.lc
+        obs["reduced_stress"] = obs["eta"] * obs["reduced_shear_rate"]
+        # Force/torque balance residual of the solved velocities, relative.
+        f_h = -apply(v) + gammadot * f_e
+        bal = jnp.sqrt(jnp.sum((f_h + f_c) ** 2)) / jnp.maximum(jnp.sqrt(jnp.sum(f_c**2) + jnp.sum((gammadot * f_e) ** 2)), 1e-300)
+        real = geom.i != geom.j
+        min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
+        info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap, n_contacts=n_c)
+        return Evaluation(v, gammadot, cf, geom, obs, info)
+
+    def time_step(ev, p):
+        """Explicit stability bound (time units) of the contact springs and gaps."""
+        if fixed_dt is not None:
+            return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
+        geom, cf = ev.geom, ev.contacts
+        dt_flow = 0.02 / jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
+        # Closing speed of each pair and the room left before the wall (0.2 hr).
+        du = ev.v[geom.j, :3] - ev.v[geom.i, :3]
+        du = du.at[:, 0].add(ev.gammadot * geom.r[:, 1])
+        closing = -jnp.sum(du * geom.n, -1)
+        room = jnp.maximum(geom.gap - 0.2 * p.hr, 0.01 * p.hr)
+        # Every listed pair, not only those in range: an open pair must not
+        # jump across the asperity layer in one step.
+        near = (geom.i != geom.j) & (closing > 0)
+        dt_gap = jnp.min(jnp.where(near, 0.25 * room / jnp.where(near, closing, 1.0), jnp.inf))
+        dt = jnp.minimum(dt_flow, dt_gap)
+        if has_contact:
+            closed = cf.closed
+            kn = _law.normal_stiffness(jnp.where(closed, cf.delta, 0.0), p.lc, p.delta_c, p.hr, p.nu)
+            a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
+            r_sq = 6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * p.hr) if lub else 0.0
+            m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
+            m_n = 1.0 / (r_sq + 1.0 / m_free)
+            lam = jnp.max(jnp.where(closed, kn * m_n, 0.0))
+            if has_friction:
+                kt = _law.tangential_stiffness(cf.fn, jnp.where(closed, cf.delta, 0.0))
+                m_t = m_free + 1 / (8 * jnp.pi * geom.a_i) + 1 / (8 * jnp.pi * geom.a_j)
+                lam = jnp.maximum(lam, jnp.max(jnp.where(closed, kt * m_t, 0.0)))
+            dt = jnp.minimum(dt, dt_safety / jnp.maximum(lam, 1e-300))
+        return dt
+
+    def commit(state, u, offset, strain, time, y, v):
+        """Fold the box, update the neighbour list and carry y by pair key."""
+        u = jnp.mod(u, 1.0)
+        offset, u = jax.lax.cond(jnp.abs(offset) >= 0.5, lambda a: _nb.fold_strain(*a), lambda a: a, (offset, u))
+        nbrs_new = nfns.update(u, offset, state.nbrs, strain - state.strain_at_build)
+        rebuilt = jnp.any(nbrs_new.reference_position != state.nbrs.reference_position)
+        y = jax.lax.cond(rebuilt, lambda yy: _nb.remap_pair_data(state.nbrs.idx, nbrs_new.idx, yy, n), lambda yy: yy, y)
+        return SimState(
+            u=u,
+            offset=offset,
+            strain=strain,
+            time=time,
+            y=y,
+            nbrs=nbrs_new,
+            strain_at_build=jnp.where(rebuilt, strain, state.strain_at_build),
+            v_guess=v,
+        )
+
+    def _move(state, ev, dt, y_new):
+        binv = jnp.linalg.inv(_nb.box_matrix(L, state.offset))
+        u = state.u + dt * ev.v[:, :3] @ binv.T
+        step = ev.gammadot * dt
+        return commit(state, u, state.offset + step, state.strain + step, state.time + dt, y_new, ev.v)
+
+    def direction(p):
+        """+1 for forward shear, -1 for reversed shear (negative rate or stress)."""
+        return jnp.where((p.stress if stress_control else p.gammadot) < 0, -1.0, 1.0)
+
+    def euler_step(state, p, remaining_strain):
+        ev = evaluate(state, p)
+        dt = time_step(ev, p)
+        g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
+        dt = jnp.minimum(dt, remaining_strain / g)
+        if has_friction:
+            u_t = _cf.contact_velocity(ev.geom, ev.v, ev.gammadot)
+            y_new = jnp.where(ev.contacts.closed[:, None], ev.contacts.y + u_t * dt, 0.0)
+        else:
+            y_new = state.y
+        return _move(state, ev, dt, y_new), ev, dt
+
+    def accumulate(acc, ev, dg):
+        """Strain-weighted sums; per-contact means are weighted by the contact count too."""
+        n_c = ev.info["n_contacts"].astype(float)
+        out = {}
+        for key in OBSERVABLES:
+            w = dg * n_c if key in PER_CONTACT else dg
+            out[key] = acc[key] + ev.obs[key] * w
+        out["_w"] = acc["_w"] + dg
+        out["_wc"] = acc["_wc"] + dg * n_c
+        return out
+
+    def averages(acc):
+        w = jnp.where(acc["_w"] > 0, acc["_w"], 1.0)
+        wc = jnp.where(acc["_wc"] > 0, acc["_wc"], 1.0)
+        return {key: acc[key] / (wc if key in PER_CONTACT else w) for key in OBSERVABLES}
+
+    def zero_acc():
+        acc = {k: jnp.zeros(()) for k in OBSERVABLES}
+        acc["_w"] = jnp.zeros(())
+        acc["_wc"] = jnp.zeros(())
+        return acc
+
+    def advance_euler(state, p, strain_end):
+        sgn = direction(p)
+
+        def cond(c):
+            st, k, *_ = c
+            return (sgn * (strain_end - st.strain) > 1e-12) & (k < max_steps)
+
+        def body(c):
+            st, k, acc, it, res, conv, gmin, fin = c
+            st2, ev, dt = euler_step(st, p, sgn * (strain_end - st.strain))
+            acc = accumulate(acc, ev, jnp.abs(ev.gammadot) * dt)
+            ok = jnp.all(jnp.isfinite(st2.u)) & jnp.isfinite(ev.obs["eta"]) & jnp.all(jnp.isfinite(st2.y))
+            return (
+                st2,
+                k + 1,
+                acc,
+                jnp.maximum(it, ev.info["iterations"]),
+                jnp.maximum(res, ev.info["residual"]),
+                conv & ev.info["converged"],
+                jnp.minimum(gmin, ev.info["min_gap_over_hr"]),
+                fin & ok,
+            )
+
+        init = (state, jnp.zeros((), jnp.int32), zero_acc(), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
+        st, k, acc, it, res, conv, gmin, fin = jax.lax.while_loop(cond, body, init)
+        overflow = st.nbrs.did_buffer_overflow != 0
+        return st, ChunkStats(averages(acc), k, jnp.zeros((), jnp.int32), it, res, conv, gmin, overflow, fin)
+
+    advance_impl = advance_euler
+    if scene.integrator == "adaptive":
+        from . import integrators as _int
+
+        advance_impl = _int.make_adaptive_advance(
+            evaluate=evaluate,
+            commit=commit,
+            accumulate=accumulate,
+            averages=averages,
+            zero_acc=zero_acc,
+            direction=direction,
+            box_length=L,
+            has_friction=has_friction,
+            chunk_strain=0.25 * skin / (r_cutoff + skin),
+            rtol=scene.rtol,
+            atol=scene.atol,
+            max_steps=max_steps,
+        )
+
+    advance = jax.jit(advance_impl)
+
+    def init(u):
+        u = jnp.asarray(u, float)
+        nbrs = nfns.allocate(u, 0.0)
+        p_cap = nbrs.idx.shape[1]
+        return SimState(
+            u=u,
+            offset=jnp.zeros(()),
+            strain=jnp.zeros(()),
+            time=jnp.zeros(()),
+            y=jnp.zeros((p_cap, 3)),
+            nbrs=nbrs,
+            strain_at_build=jnp.zeros(()),
+            v_guess=jnp.zeros((n, 6)),
+        )
+
+    def reallocate(state):
+        nbrs = nfns.allocate(state.u, state.offset, extra_capacity=0)
+        y = _nb.remap_pair_data(state.nbrs.idx, nbrs.idx, state.y, n)
+        return dataclasses.replace(state, nbrs=nbrs, y=y, strain_at_build=state.strain)
+
+    return Simulation(scene, radii_np, L, params, init, jax.jit(evaluate), advance, reallocate)

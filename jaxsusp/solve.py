@@ -1,0 +1,98 @@
+"""Matrix-free preconditioned conjugate gradients with convergence information.
+
+``jax.scipy.sparse.linalg.cg`` returns no convergence information, so a failure
+would be silent (DESIGN.md); this solver reports iterations, the relative
+residual and a converged flag, as traced values the caller checks outside jit.
+The loop is a ``lax.while_loop``: forward-mode differentiation (``jax.jvp``,
+``jax.jacfwd``) goes through it, which is what the inverse problem uses.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["SolveInfo", "pcg", "block_jacobi"]
+
+
+class SolveInfo(NamedTuple):
+    """Convergence report of one linear solve (traced scalars).
+
+    iterations: number of CG iterations taken.
+    residual: final relative residual |b - A x| / |b| (0 when b = 0).
+    converged: residual <= tol.
+    """
+
+    iterations: jax.Array
+    residual: jax.Array
+    converged: jax.Array
+
+
+def _dot(a, b):
+    return jnp.vdot(a.ravel(), b.ravel())
+
+
+def pcg(
+    apply_a: Callable,
+    b: jax.Array,
+    precondition: Callable,
+    x0: jax.Array | None = None,
+    tol: float = 1e-8,
+    maxiter: int = 500,
+):
+    """Solve A x = b for symmetric positive-definite A, matrix-free.
+
+    Args:
+      apply_a: x -> A x (same shape as b).
+      b: right-hand side, any shape.
+      precondition: r -> M^-1 r, M symmetric positive definite.
+      x0: initial guess (warm start from the previous step is cheap and good).
+      tol: relative residual target.
+      maxiter: iteration cap (static).
+    Returns:
+      (x, SolveInfo).
+    """
+    x = jnp.zeros_like(b) if x0 is None else x0
+    b_norm = jnp.sqrt(_dot(b, b))
+    # A zero right-hand side has the zero solution; keep the ratio finite.
+    scale = jnp.where(b_norm > 0, b_norm, 1.0)
+    r = b - apply_a(x)
+    z = precondition(r)
+    p = z
+    rz = _dot(r, z)
+
+    def cond(c):
+        k, x, r, z, p, rz = c
+        return (k < maxiter) & (jnp.sqrt(_dot(r, r)) > tol * scale)
+
+    def body(c):
+        k, x, r, z, p, rz = c
+        ap = apply_a(p)
+        pap = _dot(p, ap)
+        alpha = rz / jnp.where(pap != 0, pap, 1.0)
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = precondition(r)
+        rz_new = _dot(r, z)
+        beta = rz_new / jnp.where(rz != 0, rz, 1.0)
+        p = z + beta * p
+        return k + 1, x, r, z, p, rz_new
+
+    k, x, r, _, _, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, z, p, rz))
+    # True residual (recomputed: the recursive one drifts in long solves).
+    res = jnp.sqrt(_dot(b - apply_a(x), b - apply_a(x))) / scale
+    res = jnp.where(b_norm > 0, res, 0.0)
+    return x, SolveInfo(k, res, res <= 10 * tol)
+
+
+def block_jacobi(blocks: jax.Array) -> Callable:
+    """Preconditioner from per-particle diagonal blocks.
+
+    Args:
+      blocks: (N, m, m) symmetric positive-definite diagonal blocks of A.
+    Returns:
+      r -> M^-1 r for r of shape (N, m), with M = blockdiag(blocks).
+    """
+    inv = jnp.linalg.inv(blocks)
+    return lambda r: jnp.einsum("nij,nj->ni", inv, r)
