@@ -41,13 +41,12 @@ import optax
 from jaxsusp.closure import (
     TABLE3,
     ClosureParams,
-    alpha0 as closure_alpha0,
     critical_load_from_stress,
     inverse_phi_m,
-    phi_m as closure_phi_m,
     viscosity_vs_stress,
 )
-from jaxsusp.friction import FrictionLaw, brizmer, monotone_law_from_points
+from jaxsusp.contact import asperity_radius as contact_asperity_radius
+from jaxsusp.friction import FrictionLaw, monotone_law_from_points
 
 from .flowcurve import FlowCurves, flow_curves_from_arrays
 from .rheometry import parallel_plate_rim_stress
@@ -80,6 +79,15 @@ _JAMMED_LOG_MISFIT = 50.0
 # Relative eigenvalue (of the diagonally scaled J^T W J) below which a
 # direction is reported as not identified.
 _RCOND = 1e-9
+
+
+def _require_x64(what: str) -> None:
+    """The fit's rank analysis and LM steps assume float64 (DESIGN.md)."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            f"{what} needs float64: call jax.config.update('jax_enable_x64', True) first "
+            "(the jaxsusp command line does)"
+        )
 
 
 # --------------------------------------------------------------------------- errors
@@ -200,8 +208,11 @@ class FlowCurveProblem:
         d = self.data
         log_sigma_c, law, closure = self.unpack(theta)
         reduced = jnp.exp(d.log_stress - log_sigma_c)
-        log_model = jnp.log(viscosity_vs_stress(d.phi, reduced, law, closure))
-        log_model = jnp.where(jnp.isfinite(log_model), log_model, d.log_eta + _JAMMED_LOG_MISFIT)
+        eta = viscosity_vs_stress(d.phi, reduced, law, closure)
+        # Double where: a jammed point (eta = inf) gets a constant misfit, and
+        # the log never sees inf.
+        flowing = jnp.isfinite(eta)
+        log_model = jnp.where(flowing, jnp.log(jnp.where(flowing, eta, 1.0)), d.log_eta + _JAMMED_LOG_MISFIT)
         return (d.log_eta - log_model) * d.inv_sigma
 
     def loss(self, theta: jax.Array) -> jax.Array:
@@ -520,6 +531,19 @@ class FitResult:
                 var = np.where(np.any(np.abs(jac[:, touched]) > 0, axis=1), np.inf, var)
         return mu, np.sqrt(var)
 
+    def asperity_radius(self, E: float, Y0: float, nu: float) -> tuple[float, float]:
+        """Asperity radius hr [m] that gives the fitted Lc, and its one-sigma error.
+
+        Eq. 2.4 inverted (:func:`jaxsusp.contact.asperity_radius`; section 5:
+        Lc = 46 nN with E = 3 GPa, Y0 = 60 MPa, nu = 0.4 gives 156 nm). Since
+        Lc is proportional to hr^2, sigma_hr/hr = sigma_Lc/(2 Lc).
+
+        Args:
+          E: Young modulus [Pa]; Y0: yield stress [Pa]; nu: Poisson ratio.
+        """
+        hr = float(contact_asperity_radius(self.critical_load, E, Y0, nu))
+        return hr, hr * 0.5 * self.critical_load_err / self.critical_load
+
     def to_dict(self, per_stress: "JammingTable | None" = None, extra: dict | None = None) -> dict:
         """JSON-ready dict; inf/nan become null."""
         names = list(self.parameter_names)
@@ -542,7 +566,7 @@ class FitResult:
             "parameters": names,
             "theta": _json_array(self.theta),
             "correlations": {"names": names, "matrix": _json_array(self.correlation)},
-            "chi2": self.chi2,
+            "chi2": _finite_or_none(self.chi2),
             "n_points": self.n_points,
             "n_parameters": self.n_parameters,
             "dof": self.dof,
@@ -550,7 +574,7 @@ class FitResult:
             "error_model": self.error_model,
             "identifiability": self.identifiability,
             "converged": self.converged,
-            "gradient_norm": self.gradient_norm,
+            "gradient_norm": _finite_or_none(self.gradient_norm),
         }
         if per_stress is not None:
             out["per_stress"] = per_stress.to_dict()
@@ -638,6 +662,11 @@ def fit_flow_curves(
     Returns:
       FitResult.
     """
+    _require_x64("inverse.fit_flow_curves")
+    if init_law is not None and not isinstance(init_law, FrictionLaw):
+        raise ValueError(f"init_law must be a jaxsusp.friction.FrictionLaw, got {type(init_law).__name__}")
+    if law == "brizmer" and init_law is not None and init_law.kind != "brizmer":
+        raise ValueError(f"init_law of kind {init_law.kind!r} cannot start a Brizmer fit (use brizmer_law(...))")
     if n_adam < 0 or n_lm < 1:
         raise ValueError(f"need n_adam >= 0 and n_lm >= 1, got {n_adam}, {n_lm}")
     if not (a1_err >= 0 and math.isfinite(a1_err)):
@@ -678,7 +707,7 @@ def fit_flow_curves(
     converged = bool(np.isfinite(chi2) and decrement < 1e-6 * max(1.0, chi2))
 
     log_sigma_c, law_obj, closure_used = problem.unpack(jnp.asarray(theta))
-    sc = float(np.exp(log_sigma_c))
+    sc = float(np.exp(log_sigma_c)) if problem.spec.fit_sigma_c else float(sigma_c)
     ss = float(closure_used.stress_scale)
 
     def err_of(name, transform_derivative):
@@ -733,10 +762,13 @@ def fit_flow_curves(
         note += (" In this fit J^T W J is singular (rank {} of {}): not identified: {}.".format(
             int(np.sum(lap["eigenvalues"] > _RCOND * lap["eigenvalues"].max())), p,
             ", ".join(lap["unidentified"])))
-    if sc_fixed:
-        note += (" Here Sigma_c was held fixed at {:.4g} Pa{}; a general law absorbs the load scale, "
-                 "so only mu versus Fn [N] = 6 pi a1^2 Sigma_12/stress_scale is identified.".format(
+    if sc_fixed and law == "monotone":
+        note += (" Here Sigma_c was held fixed at {:.4g} Pa{}: a general law absorbs the load scale, "
+                 "so only mu versus Fn [N] = 6 pi a1^2 Sigma_12/stress_scale is identified (the "
+                 "knots' loads in N follow from the fixed Sigma_c).".format(
                      sc, " (from a Brizmer fit)" if sigma_c_prior is not None else ""))
+    elif sc_fixed:
+        note += f" Here Sigma_c was held fixed at the given {sc:.4g} Pa."
     identifiability = {
         "note": note,
         "identified_combination": "sigma_c_Pa * stress_scale",
@@ -847,6 +879,19 @@ class JammingTable:
         return out
 
 
+def _default_levels(curves: FlowCurves) -> np.ndarray:
+    """The common stress grid if every curve was measured at the same stresses;
+    otherwise a log-spaced grid over the union of the curves' ranges, as many
+    levels as the median curve has points (levels spanned by too few curves
+    are dropped later)."""
+    grids = [curves.stress[curves.curve_indices(p)] for p in curves.phi_values]
+    first = grids[0]
+    if all(g.shape == first.shape and np.allclose(g, first, rtol=1e-9, atol=0.0) for g in grids):
+        return first.copy()
+    n = int(np.median([g.size for g in grids]))
+    return np.logspace(np.log10(curves.stress.min()), np.log10(curves.stress.max()), n)
+
+
 def _interpolate_levels(curves: FlowCurves, sigma_log: np.ndarray, levels: np.ndarray):
     """ln eta and sigma(ln eta) of every curve at every level, (L, P), and validity.
 
@@ -864,7 +909,8 @@ def _interpolate_levels(curves: FlowCurves, sigma_log: np.ndarray, levels: np.nd
         x = np.log(curves.stress[idx])
         y = np.log(curves.viscosity[idx])
         s = sigma_log[idx]
-        inside = (x_levels >= x[0] * (1 + 1e-12) - 1e-12) & (x_levels <= x[-1] + 1e-12 * abs(x[-1]) + 1e-12)
+        tol = 1e-12 * max(1.0, abs(x[0]), abs(x[-1]))
+        inside = (x_levels >= x[0] - tol) & (x_levels <= x[-1] + tol)
         k = np.clip(np.searchsorted(x, x_levels) - 1, 0, x.size - 2)
         w = np.clip((x[k + 1] - x_levels) / (x[k + 1] - x[k]), 0.0, 1.0)
         log_eta[:, j] = w * y[k] + (1 - w) * y[k + 1]
@@ -973,12 +1019,15 @@ def per_stress_jamming(
     Args:
       curves: validated flow curves, no apparent rows.
       closure: constants of eq. 3.2 used to invert phi_m (Table 3).
-      stress_levels: (L,) stresses [Pa]; default: every measured stress.
+      stress_levels: (L,) stresses [Pa]; default: the curves' common stress
+        grid, or (when they differ, e.g. after Mooney-Rabinowitsch) a
+        log-spaced grid over their range with the median curve's point count.
       sigma_c: if given [Pa], fills ``reduced_stress`` = Sigma_12/Sigma_c.
       min_phi: fewest volume fractions per level (levels with fewer dropped).
     Errors: the data's errors, or the pooled scatter estimate of
     :func:`estimate_log_scatter` when absent (not rescaled per level).
     """
+    _require_x64("inverse.per_stress_jamming")
     if np.any(curves.apparent):
         raise ValueError(f"{curves.source}: apparent rim values present; apply correct_rim_values first")
     if min_phi < 3:
@@ -990,7 +1039,7 @@ def per_stress_jamming(
         )
     sigma_log, _, error_model = _log_errors(curves)
     if stress_levels is None:
-        levels = np.unique(curves.stress)
+        levels = _default_levels(curves)
     else:
         levels = np.asarray(stress_levels, dtype=float).ravel()
         if not (np.all(np.isfinite(levels)) and np.all(levels > 0)):

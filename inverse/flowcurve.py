@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxsusp.closure import TABLE3
+
 __all__ = [
     "FlowCurves",
     "read_flow_curves",
@@ -68,8 +70,17 @@ _METADATA_KEYS = _METADATA_FLOATS + ("apparent", "description", "provenance")
 PHI_MAX = 0.7
 # stress = viscosity * shear rate must hold to this relative tolerance.
 _RATE_RTOL = 0.02
-# A relative viscosity above this at phi < 0.7 means a unit slip (mPa s).
+# Plausibility bound of eta/eta0 (a unit slip, mPa s for Pa s, is a factor
+# 1000): 100 x the frictional-jamming bound 1/(1 - phi/phi_m_inf)^2 of Table 3
+# (alpha0 <= 1, phi_m >= phi_m_inf) below phi = 0.5, and 1e6 at any phi.
 _ETA_REL_MAX = 1e6
+_BOUND_FACTOR = 100.0
+_BOUND_PHI = 0.5
+
+
+def _eta_rel_bound(phi: np.ndarray) -> np.ndarray:
+    x = 1.0 - np.minimum(phi, _BOUND_PHI) / TABLE3.phi_m_inf
+    return np.where(phi < _BOUND_PHI, np.minimum(_BOUND_FACTOR / x**2, _ETA_REL_MAX), _ETA_REL_MAX)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,10 +153,11 @@ class FlowCurves:
         return idx
 
     def replace(self, **changes: Any) -> "FlowCurves":
-        """A copy with some fields changed (re-validated)."""
+        """A copy with some fields changed (re-validated; the unit plausibility
+        bound was applied, or waived, when the data were read)."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         fields.update(changes)
-        return _validated(fields, min_points_per_phi=1)
+        return _validated(fields, min_points_per_phi=1, check_units=False)
 
     def select(self, mask: np.ndarray) -> "FlowCurves":
         """The rows where ``mask`` is true, (n,) bool."""
@@ -179,7 +191,7 @@ def _check_finite_positive(name, arr, source, lines, positive=True):
     if bad.size:
         r = bad[0]
         raise ValueError(
-            f"{_where(source, r, lines)}: column '{name}' is {arr[r]!r} (NaN or infinite values are not allowed)"
+            f"{_where(source, r, lines)}: column '{name}' is {float(arr[r])} (NaN or infinite values are not allowed)"
         )
     if positive:
         bad = np.flatnonzero(arr <= 0)
@@ -190,7 +202,7 @@ def _check_finite_positive(name, arr, source, lines, positive=True):
             )
 
 
-def _validated(f: dict[str, Any], min_points_per_phi: int) -> FlowCurves:
+def _validated(f: dict[str, Any], min_points_per_phi: int, check_units: bool = True) -> FlowCurves:
     """Check every array and scalar of a FlowCurves field dict; build it."""
     source = str(f.get("source", "<arrays>"))
     lines = f.get("lines")
@@ -261,13 +273,15 @@ def _validated(f: dict[str, Any], min_points_per_phi: int) -> FlowCurves:
             "cannot be less viscous than its suspending fluid; check the units "
             "(both in Pa s, not mPa s)"
         )
-    high = np.flatnonzero(eta_rel > _ETA_REL_MAX)
+    high = np.flatnonzero(eta_rel > _eta_rel_bound(phi)) if check_units else np.zeros(0, int)
     if high.size:
         r = high[0]
         raise ValueError(
             f"{_where(source, r, lines)}: relative viscosity eta/eta0 = {eta_rel[r]:.3g} is "
             f"implausibly large at phi = {phi[r]:g}; check the units (is viscosity_Pa_s "
-            "in mPa s?)"
+            f"in mPa s?): the bound is {_eta_rel_bound(phi[r:r + 1])[0]:.3g}, 100 x the frictional "
+            "jamming limit 1/(1 - phi/phi_m_inf)^2 of Table 3; if the units are right, pass "
+            "check_units=False"
         )
 
     shear_rate = f.get("shear_rate")
@@ -319,7 +333,7 @@ def _validated(f: dict[str, Any], min_points_per_phi: int) -> FlowCurves:
             if bad.size:
                 r = bad[0]
                 raise ValueError(
-                    f"{_where(source, r, lines)}: column 'apparent' = {apparent_arr[r]!r} must be 0 or 1"
+                    f"{_where(source, r, lines)}: column 'apparent' = {float(vals[r]):g} must be 0 or 1"
                 )
             apparent_arr = vals == 1.0
         apparent = apparent_arr
@@ -384,6 +398,7 @@ def flow_curves_from_arrays(
     source: str = "<arrays>",
     description: str = "",
     min_points_per_phi: int = 5,
+    check_units: bool = True,
 ) -> FlowCurves:
     """Build validated :class:`FlowCurves` from (n,) arrays in SI units.
 
@@ -395,6 +410,7 @@ def flow_curves_from_arrays(
              particle_radius=particle_radius, delta_rho=delta_rho,
              plate_radius=plate_radius, gap=gap, source=source, description=description),
         min_points_per_phi=min_points_per_phi,
+        check_units=check_units,
     )
 
 
@@ -424,6 +440,7 @@ def read_flow_curves(
     a1: float | None = None,
     metadata: str | os.PathLike | None = None,
     min_points_per_phi: int = 5,
+    check_units: bool = True,
 ) -> FlowCurves:
     """Read and validate a flow-curve CSV (format in the module docstring).
 
@@ -433,6 +450,8 @@ def read_flow_curves(
       a1: small-particle radius [m] (16e-6 for the paper); overrides ``a1_m``.
       metadata: TOML file; default: same stem as ``path`` with ``.toml``, if present.
       min_points_per_phi: fewest points accepted per volume fraction.
+      check_units: reject relative viscosities beyond 100 x the frictional
+        jamming bound of Table 3 at phi < 0.5 (or above 1e6) as a unit slip.
     Returns:
       FlowCurves.
     Raises:
@@ -522,6 +541,7 @@ def read_flow_curves(
             description=str(meta.get("description", "")),
         ),
         min_points_per_phi=min_points_per_phi,
+        check_units=check_units,
     )
 
 

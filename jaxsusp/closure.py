@@ -140,14 +140,18 @@ def _default_law(law):
 def _atan_and_arccot(mu):
     """(atan mu, pi/2 - atan mu) for mu in [0, inf], the second exact at mu = inf.
 
-    pi/2 - atan(mu) cancels catastrophically for large mu; there we use
-    atan(1/mu) (exactly 0 at mu = inf). Double where: 1/mu is only formed where
-    mu > 1, so the gradient at mu = 0 stays finite.
+    pi/2 - atan(mu) cancels catastrophically for large mu; above mu = 1 both
+    angles are computed from u = 1/mu (u = 0 at mu = inf, where derivatives of
+    every order of u(mu) vanish, while those of atan(mu) are inf/inf). Double
+    where: 1/mu is only formed where mu > 1, atan(mu) only where mu <= 1.
     """
     big = mu > 1.0
-    inv = 1.0 / jnp.where(big, mu, 1.0)
-    arccot = jnp.where(big, jnp.arctan(inv), _HALF_PI - jnp.arctan(jnp.where(big, 1.0, mu)))
-    return jnp.arctan(mu), arccot
+    u = 1.0 / jnp.where(big, mu, 1.0)
+    atan_small = jnp.arctan(jnp.where(big, 1.0, mu))
+    atan_u = jnp.arctan(u)
+    atan = jnp.where(big, _HALF_PI - atan_u, atan_small)
+    arccot = jnp.where(big, atan_u, _HALF_PI - atan_small)
+    return atan, arccot
 
 
 def _decay(mu, x):
@@ -315,7 +319,8 @@ def _brackets(phi, log_gamma, p, dtype):
     [min, max](phi_m0, phi_m_inf), so eta_S >= eta_lo and (if phi < min phi_m)
     eta_S <= eta_hi. Above min phi_m the upper end is the largest stress
     considered, e^(s_cap). ``possible`` is False where phi >= max phi_m: no
-    friction coefficient lets the suspension flow.
+    friction coefficient lets the suspension flow; ``bounded`` is True where
+    s_hi is the rigorous upper bound (R(s_hi) >= 0 holds by construction).
     """
     a_lo, a_hi = jnp.minimum(p.alpha_0, p.alpha_inf), jnp.maximum(p.alpha_0, p.alpha_inf)
     pm_lo, pm_hi = jnp.minimum(p.phi_m0, p.phi_m_inf), jnp.maximum(p.phi_m0, p.phi_m_inf)
@@ -328,7 +333,7 @@ def _brackets(phi, log_gamma, p, dtype):
     s_hi = jnp.where(bounded, log_gamma + jnp.log(a_hi) - 2.0 * jnp.log(x_hi), jnp.maximum(s_cap, s_lo + 1.0))
     s_lo = jnp.where(possible, s_lo, 0.0)
     s_hi = jnp.where(possible, jnp.maximum(s_hi, s_lo), 1.0)
-    return s_lo, s_hi, possible
+    return s_lo, s_hi, possible, bounded
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
@@ -340,9 +345,10 @@ def _solve_log_stress(phi, log_gamma, law, p, n_iter):
     so the solve is a plain fori_loop under jit/vmap.
     """
     dtype = phi.dtype
-    lo, hi, possible = _brackets(phi, log_gamma, p, dtype)
+    lo, hi, possible, bounded = _brackets(phi, log_gamma, p, dtype)
     residual = lambda s: _residual(s, phi, log_gamma, law, p)  # noqa: E731
-    flows = possible & (residual(hi) >= 0.0)
+    # unbounded case: a flowing state exists iff the stress cap e^hi unjams the suspension
+    flows = possible & (bounded | (residual(hi) >= 0.0))
 
     def body(_, carry):
         s, lo, hi = carry
@@ -413,7 +419,7 @@ def viscosity_vs_rate(
     (= Newton in log eta_S) with bisection fallback. Uniqueness: the solution is
     unique where Gamma(sigma) = sigma/eta_S(sigma) increases with sigma, i.e.
     d log eta_S / d log sigma < 1 (shear thinning, or weak thickening). For
-    Table 3 with the Brizmer law d log Gamma/d log sigma >= 0.93 over
+    Table 3 with the Brizmer law d log Gamma/d log sigma >= 0.95 over
     phi in [0, 0.62] (tests/test_closure.py checks it on a grid), so the flow
     curve is single-valued. Derivatives with respect to phi, gamma, law.params
     and params are exact, by implicit differentiation of R(s*) = 0
@@ -547,7 +553,9 @@ def _fit_core(z0, stress_scale, mu, phi, log_eta, sigma_log, scale_by_chi2, max_
 
     p = _constrain(z, stress_scale)
     v = _vector(p)
-    residuals = lambda w: _fit_residuals(_params_from_vector(w, stress_scale), mu, phi, log_eta, sigma_log)  # noqa: E731
+    def residuals(w):
+        return _fit_residuals(_params_from_vector(w, stress_scale), mu, phi, log_eta, sigma_log)
+
     r = residuals(v)
     jac = jax.jacfwd(residuals)(v)  # (n, 6), natural coordinates
     chi2 = jnp.sum(r**2)
@@ -584,7 +592,9 @@ def fit_closure(mu, phi, eta, eta_err=None, init: ClosureParams = TABLE3, *, max
     """
     mu, phi, eta = (np.asarray(a, float) for a in (mu, phi, eta))
     if not (mu.ndim == phi.ndim == eta.ndim == 1 and mu.shape == phi.shape == eta.shape):
-        raise ValueError(f"fit_closure: mu, phi, eta must be 1-d of equal length, got {mu.shape}, {phi.shape}, {eta.shape}")
+        raise ValueError(
+            f"fit_closure: mu, phi, eta must be 1-d of equal length, got {mu.shape}, {phi.shape}, {eta.shape}"
+        )
     n = mu.shape[0]
     if n <= len(FIT_NAMES):
         raise ValueError(f"fit_closure: need more than {len(FIT_NAMES)} data points, got {n}")

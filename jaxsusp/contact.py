@@ -135,7 +135,7 @@ def _check_poisson(nu):
 
 def _check_vectors(**named):
     for name, value in named.items():
-        shape = jnp.shape(value)
+        shape = np.shape(value)
         if len(shape) == 0 or shape[-1] != 3:
             raise ValueError(f"{name} must have shape (..., 3), got {shape}")
 

@@ -126,3 +126,75 @@ def contact_stress(geom, cf: ContactForces):
     normal = jnp.einsum("pa,pb->ab", geom.r, fnv)
     tang = jnp.einsum("pa,pb->ab", geom.r, cf.ft)
     return 0.5 * (normal + normal.T), 0.5 * (tang + tang.T), 0.5 * (tang - tang.T)
+
+
+# ----------------------------------------------------------------------------
+# Linearised contact springs (implicit step)
+# ----------------------------------------------------------------------------
+class ContactStiffness(NamedTuple):
+    """Stiffness of each pair's springs for the linearised implicit step.
+
+    kn: (P,) dFn/ddelta of closed contacts (0 otherwise).
+    kt: (P,) tangential stiffness of sticking contacts (0 for sliding or open
+      ones: their force is pinned at the Coulomb limit).
+    """
+
+    kn: jax.Array
+    kt: jax.Array
+
+
+def contact_stiffness(geom, cf: ContactForces, params, friction: bool = True) -> ContactStiffness:
+    """Spring constants of eqs 2.3/2.8 (derivative) and 2.10 for the implicit step."""
+    d = jnp.where(cf.closed, cf.delta, 0.0)
+    kn = jnp.where(cf.closed, _law.normal_stiffness(d, params.lc, params.delta_c, params.hr, params.nu), 0.0)
+    if friction:
+        kt = jnp.where(cf.closed & ~cf.sliding, _law.tangential_stiffness(cf.fn, d), 0.0)
+    else:
+        kt = jnp.zeros_like(kn)
+    return ContactStiffness(kn, kt)
+
+
+def normal_velocity(geom, V, gammadot):
+    """Rate of asperity compression d(delta)/dt = n . (U_i - U_j), (P,)."""
+    du = V[geom.i, :3] - V[geom.j, :3]
+    du = du.at[:, 0].add(-gammadot * geom.r[:, 1])
+    return jnp.sum(du * geom.n, -1)
+
+
+def spring_force_rate(geom, k: ContactStiffness, V, gammadot):
+    """d(F_i)/dt of every pair's springs at velocities V, (P, 3).
+
+    dFn/dt = kn d(delta)/dt along -n; dFt/dt = -kt u_t (sticking contacts).
+    Linear in (V, gammadot): the implicit step adds dt times this to the forces.
+    """
+    rate = -(k.kn * normal_velocity(geom, V, gammadot))[:, None] * geom.n
+    return rate - k.kt[:, None] * contact_velocity(geom, V, gammadot)
+
+
+def pair_to_particles(geom, f_i, n_particles: int):
+    """Generalised forces (N, 6) of pair forces f_i on i (and -f_i on j) applied at
+    the contact points: T_i = a_i n x f_i, T_j = a_j n x f_i."""
+    t_i = geom.a_i[:, None] * jnp.cross(geom.n, f_i)
+    t_j = geom.a_j[:, None] * jnp.cross(geom.n, f_i)
+    out = jnp.zeros((n_particles, 6), f_i.dtype)
+    out = out.at[geom.i].add(jnp.concatenate([f_i, t_i], 1))
+    return out.at[geom.j].add(jnp.concatenate([-f_i, t_j], 1))
+
+
+def stiffness_diagonal_blocks(geom, k: ContactStiffness, n_particles: int):
+    """Per-particle 6x6 diagonal blocks of J^T k J (preconditioner), (N, 6, 6)."""
+    n = geom.n
+    eye = jnp.eye(3)
+    p_t = eye - n[:, :, None] * n[:, None, :]
+    nx = jnp.cross(n[:, None, :], eye[None, :, :])  # [n]_x: rows n x e_k -> transpose below
+
+    def block(a, sign):
+        # u_t = P_t (U_i - U_j + a_i Omega_i x n + a_j Omega_j x n): the Jacobian
+        # on particle i is P_t [I, -a_i [n]_x], on j P_t [-I, -a_j [n]_x].
+        skew = -a[:, None, None] * jnp.swapaxes(nx, 1, 2)
+        jt = jnp.concatenate([sign * p_t, jnp.einsum("pab,pbc->pac", p_t, skew)], axis=2)  # (P, 3, 6)
+        jn = jnp.concatenate([n, jnp.zeros_like(n)], axis=1)  # (P, 6)
+        return k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :] + k.kt[:, None, None] * jnp.einsum("pka,pkb->pab", jt, jt)
+
+    out = jnp.zeros((n_particles, 6, 6), n.dtype)
+    return out.at[geom.i].add(block(geom.a_i, 1.0)).at[geom.j].add(block(geom.a_j, -1.0))

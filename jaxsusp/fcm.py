@@ -235,10 +235,10 @@ class FCMInfo(NamedTuple):
 
     iterations: conjugate-gradient iterations (one FFT round trip each).
     residual: the Gaussian-averaged strain rate left on the particles (ambient
-      plus disturbance, recomputed from the final flow; 2-norm over particles)
-      relative to the natural scale sqrt(N |E_inf|^2 + sum |F_i / 6 pi eta
-      a_i^2|^2 + sum |T_i / 8 pi eta a_i^3|^2 + |E^0|^2), E^0 the strain rate
-      left by the initial stresslets (0 when all of these vanish).
+      plus disturbance, traceless part, recomputed from the final flow; 2-norm
+      over particles) relative to the natural scale sqrt(N |E_inf|^2 +
+      sum |F_i / 6 pi eta a_i^2|^2 + sum |T_i / 8 pi eta a_i^3|^2) (0 when
+      that vanishes). The iteration stops when it is below stresslet_tol.
     converged: the iteration stopped on its tolerance, not on max_iterations.
     fft_round_trips: FFT round trips in the call, iterations + 2.
     """
@@ -329,10 +329,20 @@ def _vdot(a, b):
     return jnp.sum(a * b)
 
 
+def _strain_scale(radii, forces, torques, e_inf, strain_rates, eta=1.0):
+    """sqrt(N |E_inf|^2 + sum |F/(6 pi eta a^2)|^2 + sum |T/(8 pi eta a^3)|^2 + |E|^2)."""
+    a = radii[:, None]
+    scale2 = (forces.shape[0] * _vdot(e_inf, e_inf)
+              + jnp.sum((forces / (6.0 * math.pi * eta * a**2)) ** 2)
+              + jnp.sum((torques / (8.0 * math.pi * eta * a**3)) ** 2)
+              + jnp.sum(jnp.asarray(strain_rates) ** 2))
+    return jnp.sqrt(scale2)
+
+
 def _make_operators(grid: FCMGrid):
     """The spreading, Stokes and interpolation operators of one grid (unjitted)."""
     n, h, p, eta = grid.n_grid, grid.h, grid.half_width, grid.viscosity
-    offsets = jnp.arange(-p, p + 1, dtype=jnp.float64)
+    int_offsets = jnp.arange(-p, p + 1, dtype=jnp.int32)
     cell_volume = h**3  # the oblique cell has unit shear determinant
 
     # Integer wave numbers of the rfftn layout (axis 0: i, 1: j, 2: k).
@@ -351,59 +361,71 @@ def _make_operators(grid: FCMGrid):
         s = jnp.asarray(strain_offset, dtype=jnp.float64)
         return fold_strain_offset(s) if grid.fold_strain else s
 
+    def nearest(v):
+        # The integer node indices are materialised once (optimization_barrier):
+        # XLA may otherwise recompute the rounding in two fusions, rounding a
+        # near-tie differently for the index and for the offset r, which puts
+        # a node's weight on its neighbour.
+        return jax.lax.optimization_barrier(jnp.floor(v + 0.5).astype(jnp.int32))
+
     def stencil(positions, radii, s) -> _Stencil:
         x, y, z = positions[:, 0], positions[:, 1], positions[:, 2]
-        j = jnp.round(y / h)[:, None] + offsets  # (N, P) rows
-        k = jnp.round(z / h)[:, None] + offsets
+        j = nearest(y / h)[:, None] + int_offsets  # (N, P) rows
+        k = nearest(z / h)[:, None] + int_offsets
         # Nearest node along x of each row j of the oblique grid.
-        i = jnp.round(x[:, None] / h - s * j)[:, :, None] + offsets  # (N, Pj, Pi)
-        rx = (i + s * j[:, :, None]) * h - x[:, None, None]
-        ry = j * h - y[:, None]
-        rz = k * h - z[:, None]
-        ii = jnp.mod(i.astype(jnp.int32), n)
-        jj = jnp.mod(j.astype(jnp.int32), n)
-        kk = jnp.mod(k.astype(jnp.int32), n)
+        i = nearest(x[:, None] / h - s * j)[:, :, None] + int_offsets  # (N, Pj, Pi)
+        fi, fj, fk = (v.astype(positions.dtype) for v in (i, j, k))
+        rx = (fi + s * fj[:, :, None]) * h - x[:, None, None]
+        ry = fj * h - y[:, None]
+        rz = fk * h - z[:, None]
+        ii, jj, kk = jnp.mod(i, n), jnp.mod(j, n), jnp.mod(k, n)
         index = (ii[:, :, :, None] * n + jj[:, :, None, None]) * n + kk[:, None, None, :]
         return _Stencil(index, rx, ry, rz, monopole_width(radii), dipole_width(radii))
 
-    def gaussians(st: _Stencil):
-        """Delta_M and Delta_D on the windows, (N, Pj, Pi, Pk) each (separable)."""
+    def factors(st: _Stencil, width):
+        """Separable Gaussian factors: Delta = gx[j, i] gy[j] gz[k] (normalised).
 
-        def one(width):
-            w2 = (2.0 * width**2)
-            gx = jnp.exp(-(st.rx**2) / w2[:, None, None])
-            gy = jnp.exp(-(st.ry**2) / w2[:, None])
-            gz = jnp.exp(-(st.rz**2) / w2[:, None])
-            norm = (math.pi * w2) ** -1.5
-            return (norm[:, None, None, None] * gy[:, :, None, None]
-                    * gx[:, :, :, None] * gz[:, None, None, :])
-
-        return one(st.sigma), one(st.sigma_d)
+        gx (N, Pj, Pi) (the x offsets depend on the row j), gy (N, Pj), gz (N, Pk)."""
+        w2 = 2.0 * width**2
+        gx = jnp.exp(-(st.rx**2) / w2[:, None, None])
+        gy = jnp.exp(-(st.ry**2) / w2[:, None]) * (math.pi * w2[:, None]) ** -1.5
+        gz = jnp.exp(-(st.rz**2) / w2[:, None])
+        return gx, gy, gz
 
     def spread_st(st: _Stencil, forces, torques, stresslets):
-        delta_m, delta_d = gaussians(st)
+        mx, my, mz = factors(st, st.sigma)
+        dx, dy, dz = factors(st, st.sigma_d)
         g = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
         # G . grad Delta_D = -(G r) Delta_D / sigma_D^2, r = node - centre.
-        g_r = (jnp.einsum("nc,nji->njic", g[:, :, 0], st.rx)[:, :, :, None, :]
-               + jnp.einsum("nc,nj->njc", g[:, :, 1], st.ry)[:, :, None, None, :]
-               + jnp.einsum("nc,nk->nkc", g[:, :, 2], st.rz)[:, None, None, :, :])
-        values = (delta_m[..., None] * forces[:, None, None, None, :]
-                  - (delta_d / st.sigma_d[:, None, None, None] ** 2)[..., None] * g_r)
+        a = -g / st.sigma_d[:, None, None] ** 2  # (N, c, d)
+        # One elementwise expression over (N, Pj, Pi, Pk, 3): XLA fuses it, so
+        # the only array written is the scatter's update operand.
+        delta_m = (mx * my[:, :, None])[:, :, :, None, None] * mz[:, None, None, :, None]
+        delta_d = (dx * dy[:, :, None])[:, :, :, None, None] * dz[:, None, None, :, None]
+        g_r = (st.rx[:, :, :, None, None] * a[:, None, None, None, :, 0]
+               + st.ry[:, :, None, None, None] * a[:, None, None, None, :, 1]
+               + st.rz[:, None, None, :, None] * a[:, None, None, None, :, 2])
+        values = delta_m * forces[:, None, None, None, :] + delta_d * g_r
         field = jnp.zeros((n**3, 3), dtype=values.dtype)
         field = field.at[st.index.reshape(-1)].add(values.reshape(-1, 3))
         return field.T.reshape(3, n, n, n)
 
     def interpolate_st(st: _Stencil, velocity_field):
-        delta_m, delta_d = gaussians(st)
         u = velocity_field.reshape(3, n**3).T[st.index]  # (N, Pj, Pi, Pk, 3)
-        velocity = cell_volume * jnp.einsum("njik,njikc->nc", delta_m, u)
-        w = u * (delta_d * (cell_volume / st.sigma_d[:, None, None, None] ** 2))[..., None]
+        mx, my, mz = factors(st, st.sigma)
+        dx, dy, dz = factors(st, st.sigma_d)
+        # Separable moments: contract z, then x (row-dependent), then y, with
+        # the factors of Delta_M, Delta_D and r Delta_D stacked (index 0, 1, 2).
+        fz = jnp.stack([mz, dz, dz * st.rz], axis=-1)  # (N, Pk, 3)
+        fx = jnp.stack([mx, dx, dx * st.rx], axis=-1)  # (N, Pj, Pi, 3)
+        fy = jnp.stack([my, dy, dy * st.ry], axis=-1)  # (N, Pj, 3)
+        m = jnp.einsum("njikc,nkt->njitc", u, fz)
+        m = jnp.einsum("njitc,njis->njstc", m, fx)
+        m = cell_volume * jnp.einsum("njstc,njr->nrstc", m, fy)  # [y, x, z] factors
+        velocity = m[:, 0, 0, 0]
         # <d_d u_c> = -int u_c d_d Delta_D = int u_c r_d Delta_D / sigma_D^2.
-        grad = jnp.stack([
-            jnp.einsum("nji,njikc->nc", st.rx, w),
-            jnp.einsum("nj,njikc->nc", st.ry, w),
-            jnp.einsum("nk,njikc->nc", st.rz, w),
-        ], axis=1)  # (N, d, c)
+        grad = jnp.stack([m[:, 1, 2, 1], m[:, 2, 1, 1], m[:, 1, 1, 2]], axis=1)
+        grad = grad / st.sigma_d[:, None, None] ** 2  # (N, d, c)
         rotation = 0.5 * jnp.einsum("ijk,njk->ni", _EPS, grad)
         strain_rate = 0.5 * (grad + jnp.swapaxes(grad, 1, 2))
         return velocity, rotation, strain_rate
@@ -544,62 +566,92 @@ def fcm_solver(
         st = stencil(positions, radii, s)
         return interpolate_st(st, stokes_s(spread_st(st, forces, torques, stresslets), s))
 
+    def round_trip(st, s, f, t, stress):
+        return interpolate_st(st, stokes_s(spread_st(st, f, t, stress), s))
+
+    def strain_left(positions, radii, forces, torques, s, e_inf, stresslets):
+        """Averaged strain rate on the particles, ambient included (traceless)."""
+        st = stencil(positions, radii, s)
+        e = round_trip(st, s, forces, torques, stresslets)[2]
+        return _traceless_symmetric(e_inf[None] + e)
+
+    def m_ss_operator(positions, radii, s):
+        """S -> -E(S), the rigidity block; projected on both sides it is symmetric
+        on all of R^(N x 3 x 3) and positive definite on the traceless symmetric part."""
+        st = stencil(positions, radii, s)
+        zeros3 = jnp.zeros(radii.shape + (3,), dtype=positions.dtype)
+
+        def m_ss(stress):
+            stress = _traceless_symmetric(stress)
+            return -_traceless_symmetric(round_trip(st, s, zeros3, zeros3, stress)[2])
+
+        return m_ss
+
+    def precondition_for(radii):
+        # Isolated-sphere inverse (20/3) pi eta a^3: exact for a dilute phase.
+        einstein = (20.0 / 3.0) * math.pi * eta * radii**3
+        return lambda r: einstein[:, None, None] * r
+
+    @jax.custom_jvp
+    def rigid_stresslets(positions, radii, forces, torques, s, e_inf, guess):
+        """Stresslets with zero averaged strain rate on every particle; (S, iterations).
+
+        Primal: conjugate gradients from the guess, stopped on the strain rate
+        left, |E| <= stresslet_tol * scale (absolute, so a good warm start costs
+        no iteration). Derivatives: implicit function theorem (rule below)."""
+        r0 = strain_left(positions, radii, forces, torques, s, e_inf, guess)
+        # Natural strain-rate scale: the ambient strain and the surface strain
+        # rates F/(6 pi eta a^2), T/(8 pi eta a^3) of each particle (and r0,
+        # for a guess with no forcing). A right-hand side that vanishes by
+        # symmetry (one sphere in a cubic box) is then not chased into rounding.
+        scale = _strain_scale(radii, forces, torques, e_inf, r0, eta)
+        correction, iterations = _pcg(m_ss_operator(positions, radii, s), r0,
+                                      precondition_for(radii), 0.0,
+                                      stresslet_tol * scale, max_iterations)
+        return guess + correction, iterations
+
+    @rigid_stresslets.defjvp
+    def _rigid_stresslets_jvp(primals, tangents):
+        positions, radii, forces, torques, s, e_inf, guess = primals
+        stresslets, iterations = rigid_stresslets(*primals)
+        # E_left(S(theta), theta) = 0  =>  M_SS dS = d_theta E_left (at fixed S);
+        # the converged S does not depend on the guess (its tangent is dropped).
+        _, e_dot = jax.jvp(lambda *theta: strain_left(*theta, stresslets),
+                           primals[:6], tangents[:6])
+        precondition = precondition_for(radii)
+
+        def solve(matvec, b):
+            # Relative stop keeps the tangent linear in the input tangent;
+            # projecting b makes this the pseudo-inverse (cotangents in reverse
+            # mode may carry antisymmetric or trace parts, the null space).
+            b = _traceless_symmetric(b)
+            return _pcg(matvec, b, precondition, stresslet_tol, 0.0, max_iterations)[0]
+
+        stresslets_dot = jax.lax.custom_linear_solve(
+            m_ss_operator(positions, radii, s), e_dot, solve, symmetric=True)
+        return (stresslets, iterations), (stresslets_dot, np.zeros((), jax.dtypes.float0))
+
     def mobility(positions, radii, forces, torques, strain_offset,
                  velocity_gradient=None, stresslet_guess=None):
         s = strain(strain_offset)
-        st = stencil(positions, radii, s)
-        zeros3 = jnp.zeros_like(forces)
         if torques is None:
-            torques = zeros3
+            torques = jnp.zeros_like(forces)
         if velocity_gradient is None:
             velocity_gradient = jnp.zeros((3, 3), dtype=forces.dtype)
         e_inf = _traceless_symmetric(velocity_gradient)
         omega_inf = 0.5 * jnp.einsum("ijk,kj->i", _EPS, velocity_gradient)
-        s0 = (jnp.zeros((forces.shape[0], 3, 3), dtype=forces.dtype)
-              if stresslet_guess is None else _traceless_symmetric(stresslet_guess))
-
-        def round_trip(f, t, stress):
-            return interpolate_st(st, stokes_s(spread_st(st, f, t, stress), s))
-
-        # Strain rate left on the particles by the guess: the CG right-hand side.
-        _, _, e0 = round_trip(forces, torques, s0)
-        rhs = _traceless_symmetric(e_inf[None] + e0)
-        # Natural strain-rate scale: the ambient strain and the surface strain
-        # rates F/(6 pi eta a^2), T/(8 pi eta a^3) of each particle (and the
-        # right-hand side itself, for a guess with no forcing). The residual is
-        # reported relative to it, so a right-hand side that vanishes by
-        # symmetry (one sphere in a cubic box) is not chased into rounding.
-        scale2 = (forces.shape[0] * _vdot(e_inf, e_inf)
-                  + jnp.sum(forces**2 / (6.0 * math.pi * eta * radii[:, None] ** 2) ** 2)
-                  + jnp.sum(torques**2 / (8.0 * math.pi * eta * radii[:, None] ** 3) ** 2)
-                  + _vdot(rhs, rhs))
-        scale = jnp.sqrt(scale2)
-
-        def m_ss(stress):  # S -> -E(S): the symmetric positive-definite block
-            return -_traceless_symmetric(round_trip(zeros3, zeros3, stress)[2])
-
-        # Isolated-sphere inverse, (20/3) pi eta a^3: exact for a dilute phase.
-        einstein = (20.0 / 3.0) * math.pi * eta * radii**3
-
-        def precondition(r):
-            return einstein[:, None, None] * r
-
-        # Relative stop (so tangent solves under jax.jvp are accurate), with an
-        # absolute floor well below tol * scale for a symmetry-cancelled b.
-        floor = 1e-3 * stresslet_tol * scale
-
-        def solve(matvec, b):
-            return _pcg(matvec, b, precondition, stresslet_tol, floor, max_iterations)
-
-        correction, iterations = jax.lax.custom_linear_solve(
-            m_ss, rhs, solve, symmetric=True, has_aux=True)
-        stresslets = s0 + correction
-        u, omega, e_final = round_trip(forces, torques, stresslets)
-        left = _traceless_symmetric(e_inf[None] + e_final)
+        guess = (jnp.zeros((forces.shape[0], 3, 3), dtype=forces.dtype)
+                 if stresslet_guess is None else _traceless_symmetric(stresslet_guess))
+        stresslets, iterations = rigid_stresslets(positions, radii, forces, torques, s,
+                                                  e_inf, guess)
+        st = stencil(positions, radii, s)
+        u, omega, e_final = round_trip(st, s, forces, torques, stresslets)
+        left = jax.lax.stop_gradient(_traceless_symmetric(e_inf[None] + e_final))
+        scale = jax.lax.stop_gradient(_strain_scale(radii, forces, torques, e_inf, 0.0, eta))
         safe_scale = jnp.where(scale > 0, scale, 1.0)
         residual = jnp.where(scale > 0, jnp.sqrt(_vdot(left, left)) / safe_scale, 0.0)
         info = FCMInfo(iterations=iterations,
-                       residual=jax.lax.stop_gradient(residual),
+                       residual=residual,
                        converged=iterations < max_iterations,
                        fft_round_trips=iterations + 2)
         velocity = u + positions @ velocity_gradient.T

@@ -276,7 +276,9 @@ def monotone_law(theta, log_load_knots, mu_min=0.01) -> FrictionLaw:
     t, k, m = _concrete(theta), _concrete(log_load_knots), _concrete(mu_min)
     if k is not None:
         if k.ndim != 1 or k.shape[0] < 2 or not np.all(np.isfinite(k)) or not np.all(np.diff(k) > 0):
-            raise ValueError("monotone_law: log_load_knots must be a finite, strictly increasing 1-d array of length >= 2")
+            raise ValueError(
+                "monotone_law: log_load_knots must be a finite, strictly increasing 1-d array of length >= 2"
+            )
         if t is not None and t.shape != k.shape:
             raise ValueError(f"monotone_law: theta shape {t.shape} must match log_load_knots shape {k.shape}")
     if t is not None and not np.all(np.isfinite(t)):

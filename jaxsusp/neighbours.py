@@ -183,6 +183,8 @@ def neighbour_fns(box_length, r_cutoff, skin=0.4, capacity_multiplier=1.5):
         # Allocate with the most tilted box (the cell size then fits every tilt),
         # then rebuild the pairs at the actual tilt.
         nbrs = neighbor_fn.allocate(u, box=tilted, extra_capacity=extra_capacity)
+        if nbrs.idx.shape[1] == 0:  # no pair yet (dilute): keep room for some
+            nbrs = neighbor_fn.allocate(u, box=tilted, extra_capacity=1)
         return _update(u, offset, nbrs, True)
 
     def update(u, offset, nbrs, strain_since_build):

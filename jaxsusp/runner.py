@@ -80,6 +80,7 @@ def state_to_arrays(state) -> tuple[dict, dict]:
         y=np.asarray(state.y),
         v_guess=np.asarray(state.v_guess),
         strain_at_build=np.asarray(state.strain_at_build),
+        rate=np.asarray(state.rate),
         nbr_idx=np.asarray(nb.idx),
         nbr_reference=np.asarray(nb.reference_position),
     )
@@ -111,6 +112,7 @@ def state_from_arrays(sim, arrays, attrs):
         nbrs=nbrs,
         strain_at_build=jnp.asarray(arrays["strain_at_build"]),
         v_guess=jnp.asarray(arrays["v_guess"]),
+        rate=jnp.asarray(arrays["rate"]),
     )
 
 

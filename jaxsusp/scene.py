@@ -75,7 +75,7 @@ FRICTION_LAWS = {
 _BRIZMER_PAPER = (0.27, 0.35)  # eq. 2.11 (Brizmer et al. 2007)
 
 _CONTROLS = ("rate", "stress")
-_INTEGRATORS = ("euler", "adaptive")
+_INTEGRATORS = ("implicit", "euler", "adaptive")
 _SIZED_BY = ("n_particles", "box_length")
 
 
@@ -107,7 +107,9 @@ class Scene:
         switches). friction requires contact.
       lubrication_cutoff: lubrication acts for gaps below this, in units of the
         pair mean radius (a_i + a_j)/2 (0.5).
-      integrator: "euler" (fixed step) or "adaptive" (diffrax).
+      integrator: "implicit" (default: step with the contact springs treated by
+        linearised backward Euler, stable at any stiffness), "euler" (explicit,
+        step bounded by the contact stiffness) or "adaptive" (diffrax Tsit5).
       dt: fixed step in strain units; None = automatic from the stiffness bound.
       rtol, atol: tolerances of the adaptive integrator.
       strain: total strain of the run.
@@ -134,7 +136,7 @@ class Scene:
     friction: bool = True
     far_field: bool = False
     lubrication_cutoff: float = 0.5
-    integrator: str = "euler"
+    integrator: str = "implicit"
     dt: float | None = None
     rtol: float = 1e-4
     atol: float = 1e-8

@@ -79,6 +79,7 @@ class SimState:
     nbrs: jax-md NeighborList (OrderedSparse).
     strain_at_build: () strain at the last neighbour rebuild.
     v_guess: (N, 6) last velocity solution (warm start of CG).
+    rate: () shear rate of the last step (the next implicit step's bound uses it).
     """
 
     u: jax.Array
@@ -89,11 +90,12 @@ class SimState:
     nbrs: object
     strain_at_build: jax.Array
     v_guess: jax.Array
+    rate: jax.Array
 
 
 jax.tree_util.register_dataclass(
     SimState,
-    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess"],
+    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "rate"],
     meta_fields=[],
 )
 
@@ -180,14 +182,23 @@ class Simulation:
     reallocate: Callable
 
 
-def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safety: float = 0.3, max_steps: int = 2_000_000):
+def make_simulation(
+    scene,
+    cg_tol: float = 1e-9,
+    cg_maxiter: int = 400,
+    dt_safety: float = 0.3,
+    max_strain_step: float = 2e-3,
+    max_steps: int = 2_000_000,
+):
     """Build the pure functions of a scene.
 
     Args:
       scene: jaxsusp.Scene (static configuration).
       cg_tol, cg_maxiter: velocity-solve tolerance and cap.
       dt_safety: fraction of the explicit stability bound used by the
-        automatic step (euler without a fixed dt).
+        automatic step (euler without a fixed dt); for the implicit step, the
+        largest compression of a contact per step in units of max(delta, delta_c).
+      max_strain_step: largest strain increment of one step (automatic steps).
       max_steps: cap on steps per advance() call (reported, never silent).
     """
     radii_np = np.asarray(scene.radii(), dtype=float)
@@ -209,6 +220,9 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
     nfns = _nb.neighbour_fns(L, r_cutoff, skin=skin)
     hydro = _hyd.near_field_model(radii, lubrication=lub, gap_cutoff=gap_cut_factor)
     fixed_dt = scene.dt
+    implicit_contacts = scene.integrator == "implicit" and has_contact
+    # First-step rate estimate under stress control: Einstein's viscosity.
+    rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if stress_control else 1.0
 
     lc, delta_c = scene.lc, scene.delta_c
     params = Params(
@@ -217,7 +231,7 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
         hr=jnp.asarray(hr0, float),
         nu=jnp.asarray(scene.nu, float),
         friction_law=scene.friction_law() if scene.mu is not None else _friction.constant(0.0),
-        gammadot=jnp.asarray(1.0),
+        gammadot=jnp.asarray(1.0, float),
         stress=jnp.asarray(scene.target_stress if stress_control else 0.0, float),
     )
 
@@ -229,8 +243,12 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
             cut = 2.0 * hr0
         return geom._replace(mask=geom.mask & (geom.gap < cut))
 
-    def evaluate(state, p):
+    def evaluate(state, p, dt=None):
+        """One velocity solve. With ``dt`` (implicit step) the contact springs are
+        linearised: forces at the end of the step F_c + dt dF/dt(V) enter the
+        balance, (R_FU + dt J^T k J) V = gammadot R_FE:E_hat + F_c + affine terms."""
         geom = geometry(state)
+        implicit = dt is not None and has_contact
         if has_contact:
             cf = _cf.contact_forces(geom, state.y, p, friction=has_friction)
             f_c = _cf.particle_forces(geom, cf, n)
@@ -238,26 +256,52 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
             cf = None
             f_c = jnp.zeros((n, 6))
         nf = hydro.assemble(geom)
-        apply = lambda v: hydro.apply(nf, v)
-        precond = _solve.block_jacobi(hydro.diagonal_blocks(nf))
-        f_e = hydro.shear_forcing(nf)
+        blocks = hydro.diagonal_blocks(nf)
+        if implicit:
+            k = _cf.contact_stiffness(geom, cf, p, friction=has_friction)
+
+            def apply(v):
+                return hydro.apply(nf, v) - dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, v, 0.0), n)
+
+            blocks = blocks + dt * _cf.stiffness_diagonal_blocks(geom, k, n)
+            # The affine shear compresses and shears the springs too (per unit rate).
+            affine = dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, jnp.zeros((n, 6)), 1.0), n)
+        else:
+            apply = lambda v: hydro.apply(nf, v)
+            affine = jnp.zeros((n, 6))
+        precond = _solve.block_jacobi(blocks)
+        f_e = hydro.shear_forcing(nf) + affine
 
         def solve(b, x0):
-            if not lub:
+            if not lub and not implicit:
                 # Diagonal drag: the preconditioner is the exact inverse.
                 return precond(b), _solve.SolveInfo(jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool))
             return _solve.pcg(apply, b, precond, x0=x0, tol=cg_tol, maxiter=cg_maxiter)
 
+        def effective(cf_, v, g):
+            """Contact forces at the end of the implicit step (those in the balance)."""
+            if not implicit:
+                return cf_
+            fn = cf_.fn + dt * k.kn * _cf.normal_velocity(geom, v, g)
+            ft = cf_.ft
+            if has_friction:
+                ft = ft - dt * k.kt[:, None] * _cf.contact_velocity(geom, v, g)
+            return cf_._replace(fn=fn, ft=ft)
+
+        def shear_moment(cf_):
+            mom_n, mom_t, _ = _cf.contact_stress(geom, cf_)
+            return (mom_n[0, 1] + mom_t[0, 1]) / volume
+
         if stress_control:
             v1, info1 = solve(f_e, None)
             vc, info2 = solve(f_c, None)
-            s1 = hydro.stresslets(nf, v1, 1.0)
-            sc_h = hydro.stresslets(nf, vc, 0.0)
-            eta1 = 1.0 + jnp.sum(s1[:, 0, 1]) / volume
-            sig_c = jnp.sum(sc_h[:, 0, 1]) / volume
+            eta1 = 1.0 + jnp.sum(hydro.stresslets(nf, v1, 1.0)[:, 0, 1]) / volume
+            sig_c = jnp.sum(hydro.stresslets(nf, vc, 0.0)[:, 0, 1]) / volume
             if has_contact:
-                mom_n, mom_t, _ = _cf.contact_stress(geom, cf)
-                sig_c = sig_c + (mom_n[0, 1] + mom_t[0, 1]) / volume
+                # The contact stress is affine in gammadot: split it like the velocity.
+                zero_cf = cf._replace(fn=jnp.zeros_like(cf.fn), ft=jnp.zeros_like(cf.ft))
+                eta1 = eta1 + shear_moment(effective(zero_cf, v1, 1.0))
+                sig_c = sig_c + shear_moment(effective(cf, vc, 0.0))
             gammadot = (p.stress - sig_c) / eta1
             v = gammadot * v1 + vc
             iters = info1.iterations + info2.iterations
@@ -276,21 +320,25 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
         obs["N1_hydro"] = (sig_h[0, 0] - sig_h[1, 1]) / g
         obs["N2_hydro"] = (sig_h[1, 1] - sig_h[2, 2]) / g
         if has_contact:
-            mom_n, mom_t, mom_a = _cf.contact_stress(geom, cf)
+            cf_eff = effective(cf, v, gammadot)
+            mom_n, mom_t, _ = _cf.contact_stress(geom, cf_eff)
             sig_cn, sig_ct = mom_n / volume, mom_t / volume
             sig_c = sig_cn + sig_ct
             closed = cf.closed
             n_c = jnp.sum(closed)
             n_c_safe = jnp.maximum(n_c, 1)
             obs["mu_mean"] = jnp.sum(jnp.where(closed, cf.mu, 0.0)) / n_c_safe
-            obs["frac_plastic"] = jnp.sum(closed & (cf.fn > p.lc)) / n_c_safe
+            obs["frac_plastic"] = jnp.sum(closed & (cf_eff.fn > p.lc)) / n_c_safe
             obs["contact_number"] = 2.0 * n_c / n
             obs["sliding_fraction"] = jnp.sum(cf.sliding) / n_c_safe
+            f_c_eff = _cf.particle_forces(geom, cf_eff, n)
         else:
+            cf_eff = None
             sig_cn = sig_ct = sig_c = jnp.zeros((3, 3))
             n_c = jnp.zeros((), jnp.int32)
-            for k in ("mu_mean", "frac_plastic", "contact_number", "sliding_fraction"):
-                obs[k] = jnp.zeros(())
+            for key in ("mu_mean", "frac_plastic", "contact_number", "sliding_fraction"):
+                obs[key] = jnp.zeros(())
+            f_c_eff = f_c
         obs["eta_contact_normal"] = sig_cn[0, 1] / g
         obs["eta_contact_tangential"] = sig_ct[0, 1] / g
         obs["eta_contact"] = sig_c[0, 1] / g
@@ -302,35 +350,39 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
         obs["gammadot"] = gammadot
         obs["reduced_shear_rate"] = 6 * jnp.pi * gammadot / p.lc
         obs["reduced_stress"] = obs["eta"] * obs["reduced_shear_rate"]
-        # Force/torque balance residual of the solved velocities, relative.
-        f_h = -apply(v) + gammadot * f_e
-        bal = jnp.sqrt(jnp.sum((f_h + f_c) ** 2)) / jnp.maximum(jnp.sqrt(jnp.sum(f_c**2) + jnp.sum((gammadot * f_e) ** 2)), 1e-300)
+        # Force/torque balance F_h + F_c of the solved velocities, relative.
+        f_h = -hydro.apply(nf, v) + gammadot * hydro.shear_forcing(nf)
+        bal = jnp.sqrt(jnp.sum((f_h + f_c_eff) ** 2)) / jnp.maximum(jnp.sqrt(jnp.sum(f_c_eff**2) + jnp.sum(f_h**2)), 1e-300)
         real = geom.i != geom.j
         min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap, n_contacts=n_c)
-        return Evaluation(v, gammadot, cf, geom, obs, info)
+        return Evaluation(v, gammadot, cf_eff, geom, obs, info)
+
+    def gap_bound(geom, v, gammadot, p):
+        """Time for the fastest closing pair to use a quarter of its room to the wall.
+
+        Every listed pair counts, not only those in range: an open pair must not
+        jump across the asperity layer in one step."""
+        du = v[geom.j, :3] - v[geom.i, :3]
+        du = du.at[:, 0].add(gammadot * geom.r[:, 1])
+        closing = -jnp.sum(du * geom.n, -1)
+        room = jnp.maximum(geom.gap - 0.2 * p.hr, 0.01 * p.hr)
+        near = (geom.i != geom.j) & (closing > 0)
+        return jnp.min(jnp.where(near, 0.25 * room / jnp.where(near, closing, 1.0), jnp.inf))
 
     def time_step(ev, p):
         """Explicit stability bound (time units) of the contact springs and gaps."""
         if fixed_dt is not None:
             return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
         geom, cf = ev.geom, ev.contacts
-        dt_flow = 0.02 / jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
-        # Closing speed of each pair and the room left before the wall (0.2 hr).
-        du = ev.v[geom.j, :3] - ev.v[geom.i, :3]
-        du = du.at[:, 0].add(ev.gammadot * geom.r[:, 1])
-        closing = -jnp.sum(du * geom.n, -1)
-        room = jnp.maximum(geom.gap - 0.2 * p.hr, 0.01 * p.hr)
-        # Every listed pair, not only those in range: an open pair must not
-        # jump across the asperity layer in one step.
-        near = (geom.i != geom.j) & (closing > 0)
-        dt_gap = jnp.min(jnp.where(near, 0.25 * room / jnp.where(near, closing, 1.0), jnp.inf))
-        dt = jnp.minimum(dt_flow, dt_gap)
+        dt = jnp.minimum(max_strain_step / jnp.maximum(jnp.abs(ev.gammadot), 1e-12), gap_bound(geom, ev.v, ev.gammadot, p))
         if has_contact:
             closed = cf.closed
             kn = _law.normal_stiffness(jnp.where(closed, cf.delta, 0.0), p.lc, p.delta_c, p.hr, p.nu)
             a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
             r_sq = 6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * p.hr) if lub else 0.0
+            # Free-sphere mobilities bound those with lubrication from above, so
+            # kn m and kt m bound the stiff eigenvalues of M K (Euler: dt < 2/lambda).
             m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
             m_n = 1.0 / (r_sq + 1.0 / m_free)
             lam = jnp.max(jnp.where(closed, kn * m_n, 0.0))
@@ -341,7 +393,26 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
             dt = jnp.minimum(dt, dt_safety / jnp.maximum(lam, 1e-300))
         return dt
 
-    def commit(state, u, offset, strain, time, y, v):
+    def implicit_time_step(state, p):
+        """Accuracy bound of the implicit step, from the previous step's velocities
+        and shear rate: the flow moves by at most max_strain_step, the fastest
+        closing pair by a quarter of its room to the wall, and no contact
+        compresses by more than dt_safety max(delta, delta_c) (the linearisation
+        error of Fn is then a few per cent)."""
+        g = state.rate
+        if fixed_dt is not None:
+            return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(g), 1e-12)
+        geom = geometry(state)
+        dt = jnp.minimum(max_strain_step / jnp.maximum(jnp.abs(g), 1e-12), gap_bound(geom, state.v_guess, g, p))
+        if has_contact:
+            delta = p.hr - geom.gap
+            closed = geom.mask & (delta > 0)
+            w = jnp.abs(_cf.normal_velocity(geom, state.v_guess, g))
+            allow = dt_safety * jnp.maximum(delta, p.delta_c)
+            dt = jnp.minimum(dt, jnp.min(jnp.where(closed & (w > 0), allow / jnp.where(w > 0, w, 1.0), jnp.inf)))
+        return dt
+
+    def commit(state, u, offset, strain, time, y, v, rate):
         """Fold the box, update the neighbour list and carry y by pair key."""
         u = jnp.mod(u, 1.0)
         offset, u = jax.lax.cond(jnp.abs(offset) >= 0.5, lambda a: _nb.fold_strain(*a), lambda a: a, (offset, u))
@@ -357,23 +428,33 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
             nbrs=nbrs_new,
             strain_at_build=jnp.where(rebuilt, strain, state.strain_at_build),
             v_guess=v,
+            # Strongly typed: a weak-typed carry would retrace the next call.
+            rate=jax.lax.convert_element_type(rate, state.rate.dtype),
         )
 
     def _move(state, ev, dt, y_new):
         binv = jnp.linalg.inv(_nb.box_matrix(L, state.offset))
         u = state.u + dt * ev.v[:, :3] @ binv.T
         step = ev.gammadot * dt
-        return commit(state, u, state.offset + step, state.strain + step, state.time + dt, y_new, ev.v)
+        return commit(state, u, state.offset + step, state.strain + step, state.time + dt, y_new, ev.v, ev.gammadot)
 
     def direction(p):
         """+1 for forward shear, -1 for reversed shear (negative rate or stress)."""
         return jnp.where((p.stress if stress_control else p.gammadot) < 0, -1.0, 1.0)
 
     def euler_step(state, p, remaining_strain):
-        ev = evaluate(state, p)
-        dt = time_step(ev, p)
-        g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
-        dt = jnp.minimum(dt, remaining_strain / g)
+        if implicit_contacts:
+            dt = implicit_time_step(state, p)
+            g = jnp.maximum(jnp.abs(state.rate), 1e-12)
+            dt = jnp.minimum(dt, remaining_strain / g)
+            # Under stress control the rate found may differ from the estimate:
+            # the last step of a chunk may then overshoot strain_end slightly.
+            ev = evaluate(state, p, dt)
+        else:
+            ev = evaluate(state, p)
+            dt = time_step(ev, p)
+            g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
+            dt = jnp.minimum(dt, remaining_strain / g)
         if has_friction:
             u_t = _cf.contact_velocity(ev.geom, ev.v, ev.gammadot)
             y_new = jnp.where(ev.contacts.closed[:, None], ev.contacts.y + u_t * dt, 0.0)
@@ -465,6 +546,7 @@ def make_simulation(scene, cg_tol: float = 1e-9, cg_maxiter: int = 400, dt_safet
             nbrs=nbrs,
             strain_at_build=jnp.zeros(()),
             v_guess=jnp.zeros((n, 6)),
+            rate=jnp.asarray(rate0, float),
         )
 
     def reallocate(state):

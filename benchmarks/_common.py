@@ -1,0 +1,39 @@
+"""Shared helpers of the benchmark scripts: machine description, results files."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import time
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def machine() -> dict:
+    import jax
+
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+    }
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (MiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def write(name: str, payload: dict, table: str) -> None:
+    """Write results/<name>.json and results/<name>.md and print the table."""
+    os.makedirs(RESULTS, exist_ok=True)
+    payload = {"machine": machine(), **payload}
+    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
+        json.dump(payload, f, indent=2, default=float)
+    with open(os.path.join(RESULTS, name + ".md"), "w") as f:
+        f.write(f"# {name}\n\nmachine: {payload['machine']}\n\n{table}\n")
+    print(table)

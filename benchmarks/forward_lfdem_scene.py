@@ -1,0 +1,83 @@
+"""Forward-simulator benchmark on the LF-DEM reference scene.
+
+N = 200, phi = 0.45, constant mu = 1, rate-controlled (Gamma = 1: normal
+stiffness ~6000 F0/a1, about LF-DEM's kn = 5000), lubrication + contacts,
+2 strain units. Prints wall time (compile excluded and included), steps,
+strain per second, CG iterations and peak memory; writes
+results/forward_lfdem_scene.{json,md}. LF-DEM takes about 40 s for this on a
+2-core machine like ours (DESIGN.md).
+
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200]
+"""
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from _common import peak_rss_mb, write  # noqa: E402
+from jaxsusp.packing import random_packing  # noqa: E402
+from jaxsusp.scene import Scene  # noqa: E402
+from jaxsusp.simulate import make_simulation  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--strain", type=float, default=2.0)
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--phi", type=float, default=0.45)
+    ap.add_argument("--integrator", default="euler")
+    args = ap.parse_args()
+    scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
+    x, _ = random_packing(scene)
+    t0 = time.perf_counter()
+    sim = make_simulation(scene)
+    st = sim.init(x / scene.box_length)
+    # Compile on a tiny chunk (a first call of the same jitted function).
+    st, cs = sim.advance(st, sim.params, 1e-4)
+    jax.block_until_ready(st.u)
+    t_compile = time.perf_counter() - t0
+    chunk = 0.1
+    steps = 0
+    iters = []
+    etas = []
+    t1 = time.perf_counter()
+    target = 1e-4
+    while target < args.strain - 1e-12:
+        target = min(target + chunk, args.strain)
+        new, cs = sim.advance(st, sim.params, target)
+        if bool(cs.overflow):
+            st = sim.reallocate(st)
+            target -= chunk
+            continue
+        st = new
+        steps += int(cs.steps)
+        iters.append(int(cs.max_iterations))
+        etas.append(float(cs.mean["eta"]))
+    jax.block_until_ready(st.u)
+    wall = time.perf_counter() - t1
+    rows = {
+        "N": args.n,
+        "phi": args.phi,
+        "strain": args.strain,
+        "integrator": args.integrator,
+        "compile_s": t_compile,
+        "wall_s": wall,
+        "wall_including_compile_s": wall + t_compile,
+        "steps": steps,
+        "strain_per_s": args.strain / wall,
+        "ms_per_step": 1e3 * wall / max(steps, 1),
+        "cg_iterations_max": max(iters),
+        "eta_mean_last_half": float(np.mean(etas[len(etas) // 2 :])),
+        "peak_rss_MiB": peak_rss_mb(),
+        "lfdem_reference_s": 40.0,
+    }
+    table = "| quantity | value |\n|---|---|\n" + "\n".join(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items())
+    write("forward_lfdem_scene", rows, table)
+
+
+if __name__ == "__main__":
+    main()

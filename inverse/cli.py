@@ -1,0 +1,151 @@
+"""``jaxsusp fit``: closure fit of rheometer flow curves from the command line.
+
+    jaxsusp fit DATA.csv --eta0 0.487 --a1 16e-6 --out FIT.json \\
+        [--law brizmer|monotone] [--figures DIR]
+
+(also ``python -m inverse.cli ...``). Steps: read and validate DATA.csv (and
+DATA.toml beside it), Mooney-Rabinowitsch on rows marked apparent (eq. 4.2),
+Shields-number flags (eq. 4.1) where the density difference is known, the
+joint closure fit of Sigma_c and mu(Fn) (eqs. 3.1-3.5), the per-stress
+alpha0/phi_m/mu_eff table (figures 12, 13, 17); writes FIT.json, prints a
+summary, optionally figures. Exit status 0 on success, 2 on bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import jax
+import numpy as np
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser(prog: str = "jaxsusp fit") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Fit the critical stress Sigma_c and the friction law mu(Fn) to flow curves "
+        "through the viscosity closure of Lobry et al. 2019 (eqs. 3.1-3.5).",
+    )
+    parser.add_argument("data", help="flow-curve CSV (phi, stress_Pa, viscosity_Pa_s[, ...])")
+    parser.add_argument("--out", required=True, help="output JSON file")
+    parser.add_argument("--eta0", type=float, help="suspending-fluid viscosity [Pa s] (else eta0_Pa_s of the TOML)")
+    parser.add_argument("--a1", type=float, help="small-particle radius [m], e.g. 16e-6 (else a1_m of the TOML)")
+    parser.add_argument("--a1-err", type=float, default=0.0, help="one-sigma error of a1 [m], added to Lc's")
+    parser.add_argument("--metadata", help="TOML metadata (default: DATA.toml beside the CSV)")
+    parser.add_argument("--law", choices=("brizmer", "monotone"), default="brizmer",
+                        help="friction law: Brizmer eq. 2.11 (mu_inf, exponent) or a general monotone law")
+    parser.add_argument("--knots", type=int, default=6, help="knots of the monotone law")
+    parser.add_argument("--sigma-c", type=float, help="hold Sigma_c fixed at this value [Pa]")
+    parser.add_argument("--free-closure", nargs="+", default=(), metavar="FIELD",
+                        help="closure constants to fit too (e.g. stress_scale: shows the degeneracy)")
+    parser.add_argument("--mr-window", type=int, default=7,
+                        help="points per local quadratic fit of the Mooney-Rabinowitsch slope")
+    parser.add_argument("--sh-min", type=float, default=10.0,
+                        help="flag points with Shields number below this (eq. 4.1)")
+    parser.add_argument("--exclude-settling", action="store_true", help="drop the flagged points from the fit")
+    parser.add_argument("--min-points", type=int, default=5, help="fewest points accepted per volume fraction")
+    parser.add_argument("--material", nargs=3, type=float, metavar=("E", "Y0", "NU"),
+                        help="asperity material (Pa, Pa, -) to convert Lc to an asperity radius (eq. 2.4)")
+    parser.add_argument("--figures", help="folder for figures (flow curves fig. 16, mu(Fn) fig. 17, figs. 12-13)")
+    parser.add_argument("--quiet", action="store_true", help="no summary on stdout")
+    return parser
+
+
+def _fmt(v, e=None, fmt="{:.4g}"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    if e is None:
+        return fmt.format(v)
+    if not math.isfinite(e):
+        return f"{fmt.format(v)} +- inf"
+    return f"{fmt.format(v)} +- {fmt.format(e)}"
+
+
+def _table_text(table) -> str:
+    lines = ["  per stress (eq. 3.1 over phi; mu_eff from eq. 3.2 inverted):",
+             "    Sigma [Pa]  n_phi  alpha0            phi_m              mu_eff           Fn [N]"]
+    for i in range(table.stress.size):
+        mu = _fmt(table.mu_eff[i], table.mu_eff_err[i], "{:.3g}") if table.invertible[i] else "(not invertible)"
+        lines.append(
+            f"    {table.stress[i]:10.4g}  {int(table.n_phi[i]):5d}  "
+            f"{_fmt(table.alpha0[i], table.alpha0_err[i], '{:.3f}'):16s}  "
+            f"{_fmt(table.phi_m[i], table.phi_m_err[i], '{:.4f}'):17s}  {mu:16s} {table.fn[i]:.3g}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Run ``jaxsusp fit``; returns the exit status (0 ok, 2 bad input)."""
+    jax.config.update("jax_enable_x64", True)
+    from . import report
+    from .fit import fit_flow_curves, per_stress_jamming
+    from .flowcurve import read_flow_curves
+    from .rheometry import correct_rim_values, settling_flags
+
+    args = build_parser().parse_args(argv)
+    try:
+        curves = read_flow_curves(args.data, eta0=args.eta0, a1=args.a1, metadata=args.metadata,
+                                  min_points_per_phi=args.min_points)
+        n_apparent = int(np.sum(curves.apparent))
+        if n_apparent:
+            curves = correct_rim_values(curves, window=args.mr_window)
+        rheometry = {"mooney_rabinowitsch": {"corrected_rows": n_apparent, "window": args.mr_window}}
+        if curves.delta_rho is not None:
+            flags = settling_flags(curves, sh_min=args.sh_min)
+            radius = curves.particle_radius if curves.particle_radius is not None else curves.a1
+            rheometry["shields"] = {
+                "sh_min": args.sh_min,
+                "particle_radius_m": radius,
+                "delta_rho_kg_m3": curves.delta_rho,
+                "stress_at_sh_1_Pa": 2.0 * radius * abs(curves.delta_rho) * 9.80665,
+                "flagged_rows": int(flags.sum()),
+                "flagged_stress_max_Pa": float(curves.stress[flags].max()) if flags.any() else None,
+                "excluded": bool(args.exclude_settling),
+            }
+            if args.exclude_settling and flags.any():
+                curves = curves.select(~flags)
+        else:
+            flags = None
+            rheometry["shields"] = "not computed: delta_rho_kg_m3 missing from the metadata"
+        result = fit_flow_curves(curves, law=args.law, free_closure=tuple(args.free_closure),
+                                 sigma_c=args.sigma_c, n_knots=args.knots, a1_err=args.a1_err)
+        try:
+            table = per_stress_jamming(curves, closure=result.closure, sigma_c=result.sigma_c)
+            table_note = None
+        except ValueError as exc:
+            table, table_note = None, str(exc)
+        extra = {"rheometry": rheometry}
+        if table_note:
+            extra["per_stress_note"] = table_note
+        if args.material is not None:
+            hr, hr_err = result.asperity_radius(*args.material)
+            extra["asperity_radius"] = {"E_Pa": args.material[0], "Y0_Pa": args.material[1],
+                                        "nu": args.material[2], "hr_m": hr, "hr_err_m": hr_err}
+        result.to_json(args.out, per_stress=table, extra=extra)
+        paths = report.write_figures(result, curves, table, args.figures) if args.figures else []
+    except ValueError as exc:
+        print(f"jaxsusp fit: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(result.summary())
+        if n_apparent:
+            print(f"  Mooney-Rabinowitsch (eq. 4.2) applied to {n_apparent} apparent rim values")
+        if flags is not None and flags.any():
+            what = "excluded from" if args.exclude_settling else "kept in"
+            print(f"  {int(flags.sum())} point(s) with Shields number < {args.sh_min:g} (settling possible, "
+                  f"eq. 4.1; up to {rheometry['shields']['flagged_stress_max_Pa']:.3g} Pa): {what} the fit")
+        if args.material is not None:
+            print(f"  asperity radius (eq. 2.4): {_fmt(hr * 1e9, hr_err * 1e9)} nm")
+        if table is not None:
+            print(_table_text(table))
+        elif table_note:
+            print(f"  per-stress table not computed: {table_note}")
+        print(f"  identifiability: {result.identifiability['note']}")
+        print(f"  wrote {args.out}" + (f" and {', '.join(paths)}" if paths else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
