@@ -37,3 +37,30 @@ def write(name: str, payload: dict, table: str) -> None:
     with open(os.path.join(RESULTS, name + ".md"), "w") as f:
         f.write(f"# {name}\n\nmachine: {payload['machine']}\n\n{table}\n")
     print(table)
+
+
+def advance_to(sim, state, params, strain_end, max_reallocations: int = 3):
+    """``sim.advance`` with the neighbour-buffer overflow handled outside jit.
+
+    On overflow the START state is reallocated (new pair capacity: the next call
+    compiles again) and the call redone from it, so nothing is lost. Reallocation
+    sizes the buffer from the start positions; if the overflow persists after
+    ``max_reallocations`` tries a RuntimeError is raised rather than looping.
+
+    Returns (start, end, stats): ``start`` is ``state`` or its reallocation; reuse
+    it for further calls that must begin from the same configuration.
+    """
+    for _ in range(max_reallocations + 1):
+        end, cs = sim.advance(state, params, strain_end)
+        if not bool(cs.overflow):
+            return state, end, cs
+        state = sim.reallocate(state)
+    raise RuntimeError(f"neighbour buffer still overflows after {max_reallocations} reallocations "
+                       f"(advance to strain {strain_end})")
+
+
+def block(tree):
+    """Wait for every array of a pytree (honest wall times under async dispatch)."""
+    import jax
+
+    return jax.block_until_ready(tree)

@@ -40,7 +40,7 @@ def main():
     st, cs = sim.advance(st, sim.params, 1e-4)
     jax.block_until_ready(st.u)
     t_compile = time.perf_counter() - t0
-    chunk = 0.1
+    chunk = 0.05
     steps = 0
     iters = []
     etas = []
@@ -51,10 +51,14 @@ def main():
         new, cs = sim.advance(st, sim.params, target)
         if bool(cs.overflow):
             st = sim.reallocate(st)
+            print(f"  neighbour buffer overflow: reallocated to {st.nbrs.idx.shape[1]} pair slots", flush=True)
             target -= chunk
             continue
         st = new
         steps += int(cs.steps)
+        print(f"  strain {target:.3f}: {int(cs.steps)} steps, max CG iterations {int(cs.max_iterations)}, "
+              f"eta {float(cs.mean['eta']):.3g}, Z {float(cs.mean['contact_number']):.2f}, "
+              f"{time.perf_counter() - t1:.1f} s", flush=True)
         iters.append(int(cs.max_iterations))
         etas.append(float(cs.mean["eta"]))
     jax.block_until_ready(st.u)

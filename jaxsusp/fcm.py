@@ -36,11 +36,15 @@ Lees-Edwards: the disturbance is periodic on the sheared lattice
 The grid is the oblique lattice x_ijk = ((i + s j) h, j h, k h), h = L / n,
 whose DFT wave vectors are k = 2 pi / L (n1, n2 - s n1, n3); every Gaussian is
 evaluated with the true Cartesian distance of a node to the particle centre,
-taking the nodes around the centre with unwrapped indices (the minimum image,
-since the support radius is below L/2) and wrapping indices mod n to address
-the grid. Spreading and interpolation touch P^3 nodes per particle (P points
-across the truncated support), so one round trip costs
-O(N P^3 + n^3 log n).
+taking the P nodes nearest the centre along each axis (per row j along x) with
+unwrapped indices, i.e. at their minimum image since P <= n, and wrapping the
+indices mod n to address the grid (node (i, j + n) is node (i, j) shifted by the
+lattice vector (s L, L, 0)). Spreading and interpolation touch P^3 nodes per
+particle, so one round trip costs O(N P^3 + n^3 log n).
+
+Derivatives: everything is differentiable in positions, forces, torques, the
+ambient flow and the strain offset; the rigidity solve carries an implicit-
+function-theorem rule (one extra solve per tangent, forward or reverse mode).
 
 Nyquist modes (|n_i| = n/2 for even n) are dropped: on the oblique grid their
 wave vector is not the negative of their conjugate partner's, which would make
@@ -284,8 +288,16 @@ class FCMSolver(NamedTuple):
     mobility(positions, radii, forces, torques, strain_offset,
              velocity_gradient=None, stresslet_guess=None) -> FCMResult:
         rigid particles: stresslets such that every particle's averaged strain
-        rate is zero in the ambient flow u_inf = G x (G traceless).
+        rate is zero in the ambient flow u_inf = G x (G traceless; with s != 0
+        it must be the simple shear u = gammadot y e_x that advects the
+        Lees-Edwards images). torques may be None. stresslet_guess: warm start
+        (e.g. the previous step's stresslets). Velocities include the ambient
+        flow at the centres; U - G Y, Omega - Omega_inf are DESIGN.md's V.
     grid: the FCMGrid.
+
+    Radii must lie in the FCMGrid.radius_range the solver was built for (the
+    windows are sized for the largest, the grid resolves the smallest); this is
+    not checked inside jit.
     """
 
     spread: Callable
@@ -516,8 +528,8 @@ def fcm_solver(
     Returns:
       FCMSolver of jitted pure functions.
     Raises:
-      ValueError: non-positive sizes, float32 mode, a Gaussian window wider than
-        the box (minimum image would fail), or an unusable grid.
+      ValueError: non-positive sizes, float32 mode, a tolerance outside (0, 1),
+        or a Gaussian window of more nodes than the grid has per side.
     """
     if not jax.config.read("jax_enable_x64"):
         raise ValueError("jaxsusp.fcm needs float64: jax.config.update('jax_enable_x64', True)")
@@ -597,17 +609,19 @@ def fcm_solver(
         """Stresslets with zero averaged strain rate on every particle; (S, iterations).
 
         Primal: conjugate gradients from the guess, stopped on the strain rate
-        left, |E| <= stresslet_tol * scale (absolute, so a good warm start costs
-        no iteration). Derivatives: implicit function theorem (rule below)."""
+        left, |E| <= stresslet_tol * scale / 2 (absolute, so a good warm start
+        costs no iteration; the 1/2 covers the drift of the recurrence residual
+        from the true one). Derivatives: implicit function theorem (rule below)."""
         r0 = strain_left(positions, radii, forces, torques, s, e_inf, guess)
         # Natural strain-rate scale: the ambient strain and the surface strain
-        # rates F/(6 pi eta a^2), T/(8 pi eta a^3) of each particle (and r0,
-        # for a guess with no forcing). A right-hand side that vanishes by
+        # rates F/(6 pi eta a^2), T/(8 pi eta a^3) of each particle (|r0| for a
+        # guess with no forcing at all). A right-hand side that vanishes by
         # symmetry (one sphere in a cubic box) is then not chased into rounding.
-        scale = _strain_scale(radii, forces, torques, e_inf, r0, eta)
+        scale = _strain_scale(radii, forces, torques, e_inf, 0.0, eta)
+        scale = jnp.where(scale > 0, scale, jnp.sqrt(_vdot(r0, r0)))
         correction, iterations = _pcg(m_ss_operator(positions, radii, s), r0,
                                       precondition_for(radii), 0.0,
-                                      stresslet_tol * scale, max_iterations)
+                                      0.5 * stresslet_tol * scale, max_iterations)
         return guess + correction, iterations
 
     @rigid_stresslets.defjvp
@@ -669,7 +683,7 @@ def fcm_solver(
 
 
 def periodic_self_mobility(a: float, box_length: float, n_grid: int, *,
-                           tol: float = 1e-8, viscosity: float = 1.0):
+                           tol: float = 1e-6, viscosity: float = 1.0):
     """Self mobilities of one FCM sphere in a periodic cube, over their Stokes values.
 
     Returns (mu_t 6 pi eta a, mu_r 8 pi eta a^3) (dimensionless), the diagonal
@@ -677,7 +691,7 @@ def periodic_self_mobility(a: float, box_length: float, n_grid: int, *,
     periodic lattice gives exactly (to exp(-L^2 / 4 sigma^2))
     mu_t 6 pi eta a = 1 - 2.837297 a/L + 4 (a/L)^3 and
     mu_r 8 pi eta a^3 = 1 - (4 pi / 3) (a/L)^3 (see tests/test_fcm.py);
-    the distance to those is the grid error.
+    the distance to those is the grid (and window, set by tol) error.
     """
     solver = fcm_solver(box_length, n_grid, radii_kinds=(a,), tol=tol,
                         viscosity=viscosity, stresslet_tol=1e-10)

@@ -47,9 +47,9 @@ d -> -d, sphere-2 scales (so B, G change sign, A, C, H, M do not).
 
 Method. Far field: the twin-multipole series of Jeffrey & Onishi 1984
 (sections 3-7: X^A, Y^A, Y^B, Y^C; recurrences eqs 4.6-4.11 and 7.3-7.5) and
-Jeffrey 1992 (G, H, M; eqs 58 and 73-76), with the corrections of Ichiki et
-al. 2013 and Townsend 2018 (his eqs 5-9, 18, 21, 29), i.e. ``F(xi) = sum_k b_k(lam) t^k`` over the even or odd
-``k`` only, ``t = 2/s' = 2/(2 + xi)``; X^C from Jeffery's (1915) exact rotlet
+Jeffrey 1992 (G, H, M; eqs 58 and 73-76), with the corrections collected by
+Townsend 2018 (his eqs 5-9, 18, 21, 29), i.e. ``F(xi) = sum_k b_k(lam) t^k``
+over the even or odd ``k`` only, ``t = 2/s' = 2/(2 + xi)``; X^C from Jeffery's (1915) exact rotlet
 images (an axial rotlet at distance h from the centre of a sphere of radius a
 has the image ``-(a/h)^3`` times itself at ``a^2/h``), expanded in the same
 powers. The ``b_k`` are computed once per ``lam`` in NumPy up to ``k = K_MAX``
@@ -59,8 +59,8 @@ computed once). Near contact the series converges like ``t^k``, too slowly for
 asymptotic form ``b_k ~ c1 + 2 c2/k - 4 c3/(k (k + 2))`` and summed in closed
 form, where ``F = c1/xi + c2 ln(1/xi) + O(1) + c3 xi ln(1/xi) + O(xi)`` is the
 near-field form (J&O 1984 eqs 3.17, 4.15-4.16, 5.6, 7.10 and section 6;
-Jeffrey 1992 eqs 19b, 27b, 35b, 48b, 64b, 79b; Townsend 2018 eqs 10-46). This is J&O's own
-construction of the O(1) constants (their A11X(lam), A12X(lam), ...) carried
+Jeffrey 1992 eqs 19b, 27b, 35b, 48b, 64b, 79b; Townsend 2018 eqs 10-46).
+This is J&O's own construction of the O(1) constants (their A11X(lam), A12X(lam), ...) carried
 through exactly, so the same formula is right at contact (the near-field form
 with its constant and xi ln xi term), at xi ~ 0.1 (where the near-field form
 alone is not, e.g. X12C is 4 % off at lam = 1) and in the far field. Its error
@@ -92,8 +92,11 @@ Blocks, with ``V = (U_i, Omega_i, U_j, Omega_j)`` minus the ambient flow:
   ``-su @ V``.
 * ``se`` (..., 2, 3, 3, 3, 3): ``R_SE``; stresslets ``se : E``.
 
-Lorentz reciprocity (the symmetry of the grand resistance matrix, Kim &
-Karrila ch. 7 and 11): ``fe[..., m, k, l] = su[..., 0, k, l, m] + su[..., 1, k, l, m]``.
+Lorentz reciprocity (the symmetry of the grand resistance matrix):
+``fe[..., m, k, l] = su[..., 0, k, l, m] + su[..., 1, k, l, m]``.
+
+``cutoff``, ``taper`` and ``xi_floor`` are static Python numbers (close over
+them under ``jit``); ``r``, the radii and ``eta`` may be traced.
 
 The gap is the actual one, ``s = |r| - a_i - a_j`` with ``r`` the minimum-image
 ``x_j - x_i`` supplied by the caller; ``xi = s/abar``, ``abar = (a_i + a_j)/2``.
@@ -112,9 +115,9 @@ Units: any consistent ones; the simulator uses a1 = 1, eta0 = 1.
 
 References: D. J. Jeffrey & Y. Onishi, J. Fluid Mech. 139, 261 (1984);
 D. J. Jeffrey, Phys. Fluids A 4, 16 (1992); S. Kim & S. J. Karrila,
-Microhydrodynamics (1991), ch. 11; K. Ichiki et al., J. Fluid Mech. 729, 5
-(2013); A. K. Townsend, arXiv:1802.08226 (2018); G. B. Jeffery, Proc. Lond.
-Math. Soc. 14, 327 (1915); A. Sierou & J. F. Brady, J. Fluid Mech. 448, 115
+Microhydrodynamics (1991), ch. 11; A. K. Townsend, arXiv:1802.08226 (2018),
+who also collects the corrections of Ichiki et al. (2013); G. B. Jeffery, Proc.
+Lond. Math. Soc. 14, 327 (1915); A. Sierou & J. F. Brady, J. Fluid Mech. 448, 115
 (2001); R. Mari, R. Seto, J. F. Morris & M. M. Denn, J. Rheol. 58, 1693 (2014).
 """
 from __future__ import annotations
@@ -228,10 +231,11 @@ def _binomial_table(m):
 def _twin_multipole(kind, init, kmax):
     """The P_npq, Q_npq of the twin-multipole recurrences, for p + q <= kmax.
 
-    kind: "X" (J&O 1984 eqs 3.9-3.11; Ichiki et al. 2013 for n0 = 2), "Y"
-    (J&O eqs 4.6-4.11, with V of Townsend 2018 eq. 18) or "Z" (Jeffrey 1992
-    eqs 73-76). init: "P1", "P2" (P_n00 = V_n00 = delta_{n,n0}) or "Q1"
-    (Q_n00 = delta_{n1}, the Y^C/Y^H family, J&O eq. 7.3-7.5).
+    kind: "X" (J&O 1984 section 3, as Townsend 2018 eqs 5-8; its n0 = 2 start
+    for X^M from Ichiki et al. 2013), "Y" (J&O eqs 4.6-4.11, V as Townsend eq.
+    18; Jeffrey 1992 eq. 58 for n0 = 2) or "Z" (Jeffrey 1992 eqs 73-76).
+    init: "P1", "P2" (P_n00 = V_n00 = delta_{n,n0}) or "Q1" (Q_n00 = delta_{n1},
+    the Y^C/Y^H family, J&O eqs 7.3-7.5).
     Computed by total order t = p + q (every term on the right has a lower
     order); only the entries that feed P_{1,2;pq}, Q_{1;pq} (n + t <= kmax + 2,
     n <= p + 1) are formed. Arrays are zero-padded so that the negative indices
@@ -274,8 +278,8 @@ def _twin_multipole(kind, init, kmax):
             cqp = -c * 3 / (2 * n * s * (n + 1))
         else:
             c = binom[ni + si, ni + 2]
-            ca = c * (2 * n + 1) / (n + 1) * (n * s * (n + s - 2 * n * s - 2) - 4 * (2 * n * s - 4 * s - 4 * n + 2)) / (
-                2 * s * (n + s) * (2 * s - 1))
+            ca = c * (2 * n + 1) / (n + 1) * (
+                n * s * (n + s - 2 * n * s - 2) - 4 * (2 * n * s - 4 * s - 4 * n + 2)) / (2 * s * (n + s) * (2 * s - 1))
             cb = c * n * (2 * n - 1) / (2 * (n + 1))
             cv = c * n * (2 * n + 1) * (2 * n - 1) / (2 * (n + 1) * (2 * s + 1))
             cvv = 2 * n / ((n + 1) * (2 * n + 3)) * c
@@ -315,7 +319,8 @@ def _twin_multipole(kind, init, kmax):
         if kind != "X":
             i1 = (base + (q - ss - 1) % size) * size
             terms = terms + cq.ravel()[ns] * Q_flat[i1 + (third + 1) % size]
-            new_q = acc(cqq.ravel()[ns] * Q_flat[i1 + third % size] + cqp.ravel()[ns] * P_flat[i0 + third % size])
+            new_q = acc(cqq.ravel()[ns] * Q_flat[i1 + third % size]
+                        + cqp.ravel()[ns] * P_flat[i0 + third % size])
         new_p = acc(terms)
         new_v = new_p + acc(v_extra)
         pp = np.arange(t + 1)
@@ -455,8 +460,10 @@ def resistance_scalars(xi, lam):
       lam: a2/a1 > 0, a concrete Python/NumPy number (static).
     Returns:
       dict with the keys :data:`SCALAR_NAMES` -> arrays of xi's shape, in the
-      normalisation of the module docstring (Kim & Karrila / Townsend 2018).
-      Exact (about 1e-4 relative) for every xi > 0; differentiable in xi.
+      normalisation of the module docstring (Kim & Karrila / Townsend 2018),
+      exact to the accuracy stated there for every xi > 0; differentiable in xi.
+      The first call computes the lam-independent recurrences (~3 s), each new
+      lam its series (~10 ms); both are cached.
     Raises:
       ValueError: lam not a positive number, or concrete xi not > 0.
     """
@@ -468,7 +475,8 @@ def resistance_scalars(xi, lam):
     coef, parity, cs = _series_table(lam)
     xi = jnp.asarray(xi, dtype=jnp.result_type(float))
     weights = cs * np.array([1.0, 2.0, -4.0])
-    values = _sum_series(xi, jnp.asarray(coef, xi.dtype), jnp.asarray(weights, xi.dtype), tuple(int(p) for p in parity))
+    values = _sum_series(xi, jnp.asarray(coef, xi.dtype), jnp.asarray(weights, xi.dtype),
+                         tuple(int(p) for p in parity))
     return {key: values[..., col] for col, key in enumerate(SCALAR_NAMES)}
 
 
@@ -542,6 +550,9 @@ class PairResistance(NamedTuple):
 
 
 def _check_options(cutoff, taper, xi_floor):
+    if any(isinstance(x, jax.core.Tracer) for x in (cutoff, taper, xi_floor)):
+        raise ValueError("lubrication cutoff, taper and xi_floor must be static Python numbers "
+                         "(close over them instead of passing them through jit)")
     cutoff, taper, xi_floor = float(cutoff), float(taper), float(xi_floor)
     if not 0.0 < cutoff <= 1.0:
         raise ValueError(f"lubrication cutoff = {cutoff} (gap in units of the mean radius) must be "
@@ -631,10 +642,14 @@ def pair_resistance(r, a_i, a_j, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4) 
       r: (..., 3) x_j - x_i (minimum image, from the caller).
       a_i, a_j: radii, broadcastable to r.shape[:-1].
       eta: viscosity.
-      cutoff: gap cut-off in units of the mean radius (a_i + a_j)/2, in (0, 1]:
-        the blocks and their derivatives vanish at s = cutoff (a_i + a_j)/2.
-      taper: fraction of the cutoff over which the C1 smoothstep acts, (0, 1].
-      xi_floor: scaled gaps below it (and overlaps) are evaluated at it.
+      cutoff: gap cut-off in units of the mean radius (a_i + a_j)/2, in (0, 1]
+        (static); the blocks and their derivatives vanish at
+        s = cutoff (a_i + a_j)/2. Default 0.5.
+      taper: fraction of the cutoff over which the C1 smoothstep acts, (0, 1]
+        (static). Default 0.5: full singular forms for xi <= 0.25, tapered on
+        0.25 < xi < 0.5.
+      xi_floor: scaled gaps below it (and overlaps) are evaluated at it
+        (static). Default 1e-4, below the contact law's s > 0.2 hr ~ 1e-3.
     Returns:
       PairResistance(fu, fe, su, se), see the module docstring for the
       conventions; singular (lubrication) terms only.

@@ -26,8 +26,13 @@ Traps handled here (DESIGN.md, jax-md 0.2.29):
   relative to each other too: a rebuild is forced when the strain since the last
   build could have moved a pair by more than the skin (:func:`update`).
 
-Pairs are in jax-md's ``OrderedSparse`` format: ``idx`` (2, P) with
-``idx[0] < idx[1]`` and padding entries equal to N.
+Pairs: jax-md's ``Dense`` list (N, M) is converted to ordered pairs
+(:func:`pairs`): ``idx`` (2, P), P = ceil(N M / 2), with ``idx[0] < idx[1]``
+and padding entries equal to N. jax-md 0.2.29's ``Sparse`` and
+``OrderedSparse`` formats are wrong under x64 (an int64 -> int32 scatter in
+their pruning scrambles the pairs: most listed pairs are far apart and most
+close pairs are missing; tests/test_neighbours.py checks it), so they are not
+used.
 """
 from __future__ import annotations
 
@@ -40,6 +45,7 @@ import numpy as np
 from jax_md import partition, space
 
 __all__ = [
+    "pairs",
     "box_matrix",
     "fold_strain",
     "to_cartesian",
@@ -50,6 +56,26 @@ __all__ = [
     "list_errors",
     "remap_pair_data",
 ]
+
+
+def pairs(nbrs):
+    """Ordered pairs (2, P) int32 of a Dense jax-md neighbour list (N, M).
+
+    Each pair (i < j) appears once; P = ceil(N M / 2) bounds their number (every
+    pair is listed from both ends). Padding entries are N. Deterministic: the
+    same dense list gives the same pair order, so per-pair data stay aligned
+    between rebuilds.
+    """
+    idx = nbrs.idx.astype(jnp.int32)
+    n, m = idx.shape
+    cap = (n * m + 1) // 2
+    i = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, m)).reshape(-1)
+    j = idx.reshape(-1)
+    keep = (j < n) & (j > i)
+    slot = jnp.where(keep, jnp.cumsum(keep.astype(jnp.int32)) - 1, cap)
+    out_i = jnp.full((cap + 1,), n, jnp.int32).at[slot].set(jnp.where(keep, i, n))
+    out_j = jnp.full((cap + 1,), n, jnp.int32).at[slot].set(jnp.where(keep, j, n))
+    return jnp.stack([out_i[:cap], out_j[:cap]])
 
 
 def fold_strain(offset, u):
@@ -141,6 +167,7 @@ class NeighbourFns:
 
     allocate(u, offset) -> NeighborList      (outside jit; allocates capacity)
     update(u, offset, nbrs, strain_since_build) -> NeighborList  (jit-safe)
+    (jax-md Dense format; ordered pairs from :func:`pairs`)
     """
 
     allocate: Callable
@@ -151,7 +178,7 @@ class NeighbourFns:
 
 
 def neighbour_fns(box_length, r_cutoff, skin=0.4, capacity_multiplier=1.5):
-    """jax-md OrderedSparse neighbour lists on the Lees-Edwards box.
+    """jax-md neighbour lists (Dense format) on the Lees-Edwards box.
 
     Args:
       box_length: L (a1).
@@ -169,7 +196,7 @@ def neighbour_fns(box_length, r_cutoff, skin=0.4, capacity_multiplier=1.5):
         dr_threshold=skin,
         capacity_multiplier=capacity_multiplier,
         fractional_coordinates=True,
-        format=partition.OrderedSparse,
+        format=partition.Dense,
     )
 
     def _update(u, offset, nbrs, force):
@@ -184,14 +211,19 @@ def neighbour_fns(box_length, r_cutoff, skin=0.4, capacity_multiplier=1.5):
         # then rebuild the pairs at the actual tilt.
         nbrs = neighbor_fn.allocate(u, box=tilted, extra_capacity=extra_capacity)
         if nbrs.idx.shape[1] == 0:  # no pair yet (dilute): keep room for some
-            nbrs = neighbor_fn.allocate(u, box=tilted, extra_capacity=1)
+            nbrs = neighbor_fn.allocate(u, box=tilted, extra_capacity=2)
         return _update(u, offset, nbrs, True)
 
     def update(u, offset, nbrs, strain_since_build):
-        # Relative displacement of two particles a distance r_cutoff + skin apart
-        # due to a tilt change ds is at most ds (r_cutoff + skin): rebuild before
-        # it eats half the skin.
-        return _update(u, offset, nbrs, jnp.abs(strain_since_build) * (r_cutoff + skin) > 0.5 * skin)
+        # A pair can close by twice the largest particle displacement plus the
+        # relative displacement ds (r_cutoff + skin) that a tilt change ds gives
+        # two particles r_cutoff + skin apart: rebuild before that eats the skin
+        # (jax-md alone watches only the displacements).
+        du = u - nbrs.reference_position
+        du = du - jnp.round(du)
+        disp = jnp.sqrt(jnp.max(jnp.sum((du @ box_matrix(box_length, offset).T) ** 2, -1)))
+        tilt = jnp.abs(strain_since_build) * (r_cutoff + skin)
+        return _update(u, offset, nbrs, 2.0 * disp + tilt > skin)
 
     return NeighbourFns(allocate, update, float(r_cutoff), float(skin), float(box_length))
 

@@ -75,7 +75,7 @@ class SimState:
     strain: () accumulated strain gamma.
     time: () time in simulator units T.
     y: (P, 3) tangential spring displacement of each listed pair (a1),
-       aligned with nbrs.idx; carried across rebuilds by pair key.
+       aligned with neighbours.pairs(nbrs); carried across rebuilds by pair key.
     nbrs: jax-md NeighborList (OrderedSparse).
     strain_at_build: () strain at the last neighbour rebuild.
     v_guess: (N, 6) last velocity solution (warm start of CG).
@@ -236,7 +236,7 @@ def make_simulation(
     )
 
     def geometry(state):
-        geom = _nb.pair_geometry(state.u, radii, state.nbrs.idx, L, state.offset, jnp.inf)
+        geom = _nb.pair_geometry(state.u, radii, _nb.pairs(state.nbrs), L, state.offset, jnp.inf)
         if lub:
             cut = gap_cut_factor * 0.5 * (geom.a_i + geom.a_j)
         else:
@@ -418,7 +418,7 @@ def make_simulation(
         offset, u = jax.lax.cond(jnp.abs(offset) >= 0.5, lambda a: _nb.fold_strain(*a), lambda a: a, (offset, u))
         nbrs_new = nfns.update(u, offset, state.nbrs, strain - state.strain_at_build)
         rebuilt = jnp.any(nbrs_new.reference_position != state.nbrs.reference_position)
-        y = jax.lax.cond(rebuilt, lambda yy: _nb.remap_pair_data(state.nbrs.idx, nbrs_new.idx, yy, n), lambda yy: yy, y)
+        y = jax.lax.cond(rebuilt, lambda yy: _nb.remap_pair_data(_nb.pairs(state.nbrs), _nb.pairs(nbrs_new), yy, n), lambda yy: yy, y)
         return SimState(
             u=u,
             offset=offset,
@@ -536,7 +536,7 @@ def make_simulation(
     def init(u):
         u = jnp.asarray(u, float)
         nbrs = nfns.allocate(u, 0.0)
-        p_cap = nbrs.idx.shape[1]
+        p_cap = _nb.pairs(nbrs).shape[1]
         return SimState(
             u=u,
             offset=jnp.zeros(()),
@@ -549,9 +549,16 @@ def make_simulation(
             rate=jnp.asarray(rate0, float),
         )
 
-    def reallocate(state):
+    def reallocate(state, growth: float = 1.5):
+        """New neighbour buffer (outside jit) at least ``growth`` times the old one:
+        an overflow in the middle of a chunk needs more room than the pairs of
+        the chunk's start, so re-allocating at the same size would overflow again."""
+        old_cap = int(state.nbrs.idx.shape[1])
         nbrs = nfns.allocate(state.u, state.offset, extra_capacity=0)
-        y = _nb.remap_pair_data(state.nbrs.idx, nbrs.idx, state.y, n)
+        short = int(np.ceil(growth * old_cap)) - int(nbrs.idx.shape[1])
+        if short > 0:
+            nbrs = nfns.allocate(state.u, state.offset, extra_capacity=short)
+        y = _nb.remap_pair_data(_nb.pairs(state.nbrs), _nb.pairs(nbrs), state.y, n)
         return dataclasses.replace(state, nbrs=nbrs, y=y, strain_at_build=state.strain)
 
     return Simulation(scene, radii_np, L, params, init, jax.jit(evaluate), advance, reallocate)

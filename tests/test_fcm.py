@@ -9,7 +9,7 @@ two-sphere solutions (Stimson & Jeffery 1926; Maude 1961, Brenner 1961).
 Derivations used (one Gaussian FCM sphere, radius a, in a periodic cube L, V = L^3):
 
 * Translation. mu_t = (1/eta V) sum_{k != 0} (2/3) exp(-k^2 sigma^2) / k^2. Write
-  exp(-k^2 s^2)/k^2 = 1/k^2 - h(k), h = (1 - exp(-k^2 sigma^2))/k^2 smooth with
+  exp(-k^2 sigma^2)/k^2 = 1/k^2 - h(k), h = (1 - exp(-k^2 sigma^2))/k^2 smooth with
   h(0) = sigma^2. The 1/k^2 part is the point-force lattice sum (Hasimoto 1959:
   -2.837297/(6 pi eta L), universal). By Poisson summation
   (1/V) sum_{k != 0} h - int h d^3k/(2 pi)^3 = -h(0)/V + O(exp(-L^2/4 sigma^2)),
@@ -21,16 +21,17 @@ Derivations used (one Gaussian FCM sphere, radius a, in a periodic cube L, V = L
 * Rotation. mu_r = (1/eta V) sum_{k != 0} (1/6) exp(-k^2 sigma_D^2), and
   (1/V) sum_{k != 0} exp(-k^2 sigma_D^2) - int = -1/V + O(exp(-L^2/4 sigma_D^2)), so
   mu_r 8 pi eta a^3 = 1 - (4 pi/3) (a/L)^3 = 1 - phi, i.e. c = 4 pi / 3.
-* Stresslet in shear (dilute viscosity). With n = k L / 2 pi and
-  Q(n) = (nx^2 + ny^2 - 4 nx^2 ny^2)/(2 |n|^4) |n|^2 (angular mean 1/5, which
-  alone gives the Einstein stresslet), the xy strain rate a stresslet S_xy
+* Stresslet in shear (dilute viscosity). With n = k L / 2 pi, e = n/|n| and
+  Q(n) = (ex^2 + ey^2 - 4 ex^2 ey^2)/2 (angular mean 1/5, which alone gives
+  the Einstein stresslet), the xy strain rate a stresslet S_xy
   induces on its own lattice is -(S_xy/eta)(1/V) sum_{k != 0} Q exp(-k^2 sigma_D^2),
   hence exactly (to O(exp(-L^2/4 sigma_D^2)))
   S_xy / ((20/3) pi eta a^3 E_xy) = 1 / (1 + 5 phi (C(eps) - 1/5)),
   C(eps) = sum_{n != 0} (Q(n) - 1/5) exp(-eps |n|^2), eps = 4 pi^2 sigma_D^2 / L^2.
   C(0) = 0.3716 (the point-stresslet lattice sum), so
   eta_S = 1 + 2.5 phi (1 - 0.858 phi + O(phi^(5/3))) for a simple cubic array
-  sheared along its axes: Einstein's 2.5 phi as phi -> 0.
+  sheared along its axes (the phi^(5/3) term is the Gaussian's finite size):
+  Einstein's 2.5 phi as phi -> 0.
 """
 import functools
 import math
@@ -90,7 +91,7 @@ class SpectralFCM:
         self.L, self.eta = float(box_length), eta
         sigma = self.a / math.sqrt(math.pi)
         sigma_d = self.a / (6.0 * math.sqrt(math.pi)) ** (1.0 / 3.0)
-        k_max = 6.0 / sigma_d.min()  # exp(-k^2 sigma_D^2) < 3e-16 beyond
+        k_max = 5.2 / sigma_d.min()  # exp(-k^2 sigma_D^2) < 2e-12 beyond
         m = int(math.ceil(k_max * self.L / (2 * math.pi))) + 1
         m2 = int(math.ceil(m * (1 + abs(strain_offset)))) + 1
         n1, n2, n3 = np.meshgrid(np.arange(-m, m + 1), np.arange(-m2, m2 + 1),
@@ -107,13 +108,15 @@ class SpectralFCM:
         """Batched grand mobility: (B, N, 3), (B, N, 3), (B, N, 3, 3) -> U, Omega, E."""
         g = stresslets + 0.5 * np.einsum("cdk,bnk->bncd", _EPS, torques)
         f_hat = (np.einsum("qn,bnc->bqc", self.phase * self.d_m, forces)
-                 + 1j * np.einsum("qn,bncd,qd->bqc", self.phase * self.d_d, g, self.k))
+                 + 1j * np.einsum("qn,bncd,qd->bqc", self.phase * self.d_d, g, self.k,
+                                  optimize=True))
         kf = np.einsum("qc,bqc->bq", self.k, f_hat) / self.k2
         u_hat = (f_hat - self.k[None] * kf[..., None]) / (self.eta * self.k2[None, :, None])
         back = np.conj(self.phase)
         volume = self.L**3
         velocity = np.einsum("qn,bqc->bnc", back * self.d_m, u_hat).real / volume
-        grad = np.einsum("qn,qd,bqc->bndc", 1j * back * self.d_d, self.k, u_hat).real / volume
+        grad = np.einsum("qn,qd,bqc->bndc", 1j * back * self.d_d, self.k, u_hat,
+                         optimize=True).real / volume
         rotation = 0.5 * np.einsum("ijk,bnjk->bni", _EPS, grad)
         return velocity, rotation, 0.5 * (grad + np.swapaxes(grad, -1, -2))
 
@@ -156,8 +159,9 @@ def _regularised_stokeslet(x, tau2):
     return ((d2 + d1 / r) * jnp.eye(3) + (d1 / r - d2) * jnp.outer(e, e)) / (8.0 * jnp.pi)
 
 
-_d_stokeslet = jax.jacfwd(_regularised_stokeslet)  # [a, c, d] = d_d G_ac
-_dd_stokeslet = jax.jacfwd(_d_stokeslet)  # [a, c, d, b] = d_b d_d G_ac
+_d_stokeslet = jax.jit(jax.jacfwd(_regularised_stokeslet))  # [a, c, d] = d_d G_ac
+_dd_stokeslet = jax.jit(jax.jacfwd(jax.jacfwd(_regularised_stokeslet)))  # [a, c, d, b]
+_regularised_stokeslet_jit = jax.jit(_regularised_stokeslet)
 
 
 def _unbounded_rigid_pair(y, a, forces):
@@ -192,7 +196,7 @@ def _unbounded_rigid_pair(y, a, forces):
     for i in range(2):
         j = 1 - i
         x = jnp.asarray(y[i] - y[j])
-        u = (_regularised_stokeslet(x, var_m[i] + var_m[j]) @ forces[j]
+        u = (_regularised_stokeslet_jit(x, var_m[i] + var_m[j]) @ forces[j]
              + jnp.einsum("acd,cd->a", _d_stokeslet(x, var_m[i] + var_d[j]), s[j]))
         out.append(forces[i] / (6.0 * math.pi * a[i]) + np.asarray(u))
     return np.array(out)
@@ -548,7 +552,7 @@ def _dilute_configuration(n_particles, box_length, seed):
 def test_stresslet_iteration_converges_and_reports():
     box_length = 10.0
     solver = _solver(box_length, 32, (1.0, 1.4), 1e-4, True, 1e-8)
-    y, a = _dilute_configuration(24, box_length, seed=3)  # phi = 0.24
+    y, a = _dilute_configuration(24, box_length, seed=3)  # phi = 0.19
     rng = np.random.default_rng(4)
     f, t = jnp.array(rng.normal(size=(24, 3))), jnp.array(rng.normal(size=(24, 3)))
     grad_u = fcm.simple_shear_gradient(1.0)
@@ -564,15 +568,16 @@ def test_stresslet_iteration_converges_and_reports():
     # divergence error, ~tol, and is no part of the rigidity condition)
     _, _, e = solver.apply(y, a, f, t, res.stresslet, 0.2)
     left = _traceless_symmetric(np.asarray(e) + np.asarray(0.5 * (grad_u + grad_u.T)))
-    e_scale = np.sqrt(24 * 0.5 + np.sum(np.asarray(f) ** 2 / (6 * np.pi * np.asarray(a)[:, None] ** 2) ** 2)
-                      + np.sum(np.asarray(t) ** 2 / (8 * np.pi * np.asarray(a)[:, None] ** 3) ** 2))
+    a_col = np.asarray(a)[:, None]
+    e_scale = np.sqrt(24 * 0.5 + np.sum((np.asarray(f) / (6 * np.pi * a_col**2)) ** 2)
+                      + np.sum((np.asarray(t) / (8 * np.pi * a_col**3)) ** 2))
     assert np.linalg.norm(left) / e_scale < 2e-8
     # stresslets are symmetric and traceless
     s = np.asarray(res.stresslet)
     np.testing.assert_allclose(s, _traceless_symmetric(s), atol=1e-14)
     # warm start from the converged stresslets: no iteration needed, same answer
     warm = solver.mobility(y, a, f, t, 0.2, grad_u, stresslet_guess=res.stresslet)
-    assert int(warm.info.iterations) <= 1
+    assert int(warm.info.iterations) == 0
     np.testing.assert_allclose(warm.velocity, res.velocity, atol=1e-8)
     # stresslet_stress is (1/V) sum S
     np.testing.assert_allclose(fcm.stresslet_stress(res.stresslet, box_length**3),
@@ -581,12 +586,13 @@ def test_stresslet_iteration_converges_and_reports():
 
 def test_no_recompilation_on_second_call():
     solver = _solver(10.0, 32, (1.0, 1.4), 1e-4, True, 1e-8)
-    y, a = _dilute_configuration(6, 10.0, seed=5)
-    f = np.ones((6, 3))
+    y, a = _dilute_configuration(24, 10.0, seed=3)
+    f = np.ones((24, 3))
     grad_u = fcm.simple_shear_gradient(1.0)
-    solver.mobility(jnp.array(y), jnp.array(a), jnp.array(f), jnp.zeros((6, 3)), 0.1, grad_u)
+    solver.mobility(jnp.array(y), jnp.array(a), jnp.array(f), jnp.zeros((24, 3)), 0.1, grad_u)
     size = solver.mobility._cache_size()
-    solver.mobility(jnp.array(y + 0.3), jnp.array(a), jnp.array(-f), jnp.ones((6, 3)), -0.4,
+    # new positions, forces, torques, strain offset (across the fold) and shear rate
+    solver.mobility(jnp.array(y + 0.3), jnp.array(a), jnp.array(-f), jnp.ones((24, 3)), 0.7,
                     2.0 * grad_u)
     assert solver.mobility._cache_size() == size
 
@@ -594,42 +600,52 @@ def test_no_recompilation_on_second_call():
 # ----------------------------------------------------------------------------
 # Gradients
 # ----------------------------------------------------------------------------
+_GRAD_SOLVER = dict(box_length=8.0, n_grid=24, radii_kinds=(1.0, 1.4), tol=1e-4,
+                    fold_strain=True, stresslet_tol=1e-11)
+
+
+def _differentiable_outputs(y, f, grad_u, s):
+    """All outputs of the rigid mobility as one vector (one jvp / vjp compile)."""
+    solver = _solver(**_GRAD_SOLVER)
+    a = jnp.array([1.0, 1.4, 1.0])[: y.shape[0]]
+    t = 0.5 * jnp.roll(f, 1, axis=1)  # torques too, vanishing with the forces
+    r = solver.mobility(y, a, f, t, s, grad_u)
+    return jnp.concatenate([r.velocity.ravel(), r.angular_velocity.ravel(),
+                            r.stresslet.ravel(), r.info.residual[None]])
+
+
 def test_gradients_match_finite_differences():
-    solver = _solver(8.0, 24, (1.0, 1.4), 1e-4, True, 1e-11)
     y = jnp.array([[1.1, 2.2, 3.3], [4.4, 1.3, 5.2], [6.1, 6.2, 1.7]])
-    a = jnp.array([1.0, 1.4, 1.0])
     f = jnp.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.3], [0.0, 0.0, -1.0]])
-    t = jnp.array([[0.0, 0.0, 1.0], [0.3, 0.0, 0.0], [0.0, 0.0, 0.0]])
     grad_u = fcm.simple_shear_gradient(1.0)
-
-    def outputs(y, s):
-        r = solver.mobility(y, a, f, t, s, grad_u)
-        return jnp.concatenate([r.velocity.ravel(), r.angular_velocity.ravel(),
-                                r.stresslet.ravel()])
-
-    # forward mode (the inverse problem's) and reverse mode, through the
-    # implicit (custom_linear_solve) differentiation of the rigidity solve
-    check_grads(lambda y: outputs(y, 0.23), (y,), order=1, modes=("fwd", "rev"),
-                eps=1e-5, atol=1e-4, rtol=1e-4)
-    check_grads(lambda s: outputs(y, s), (0.23,), order=1, modes=("fwd",),
+    # Forward mode (the inverse problem's) and reverse mode through the
+    # implicit-function-theorem rule of the rigidity solve, in positions,
+    # forces, ambient flow and the Lees-Edwards strain offset. (residual is
+    # reported without gradient: its entry is constant to the checks.)
+    check_grads(lambda y, f, g, s: _differentiable_outputs(y, f, g, s)[:-1],
+                (y, f, grad_u, 0.23), order=1, modes=("fwd", "rev"),
                 eps=1e-5, atol=1e-4, rtol=1e-4)
 
 
 def test_gradients_finite_at_singular_points():
-    # No forcing at all (zero right-hand side, zero residual scale) and a sphere
-    # exactly on a node: the k = 0 mode and the residual division are guarded.
-    solver = _solver(8.0, 24, (1.0, 1.4), 1e-4, True, 1e-11)
-    y = jnp.array([[2.0, 2.0, 2.0], [5.0, 5.0, 6.0]])
-    a = jnp.array([1.0, 1.4])
+    # No forcing at all (zero right-hand side, zero residual scale) with a
+    # sphere exactly on a node, at the folding point s = -1/2: the k = 0 mode,
+    # the residual division and the rigidity solve are all guarded.
+    y = jnp.array([[2.0, 2.0, 2.0], [5.0, 5.0, 6.0], [3.0, 6.5, 5.5]])
+    zero = jnp.zeros((3, 3))
 
-    def total(y, f, rate):
-        r = solver.mobility(y, a, f, jnp.zeros((2, 3)), -0.5, fcm.simple_shear_gradient(rate))
-        return jnp.sum(r.velocity**2) + jnp.sum(r.stresslet**2) + r.info.residual
+    def total(y, f, g, s):
+        return jnp.sum(_differentiable_outputs(y, f, g, s) ** 2)
 
-    g = jax.grad(total, argnums=(0, 1, 2))(y, jnp.zeros((2, 3)), 0.0)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
-    tangent = jax.jvp(lambda r: total(y, jnp.zeros((2, 3)), r), (0.0,), (1.0,))[1]
-    assert np.isfinite(float(tangent))
+    grads = jax.grad(total, argnums=(0, 1, 2, 3))(y, zero, zero, -0.5)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in grads)
+    out, tangent = jax.jvp(lambda y, f, g, s: _differentiable_outputs(y, f, g, s),
+                           (y, zero, zero, -0.5), (y, zero, zero.at[0, 1].set(1.0), 1.0))
+    assert np.all(np.isfinite(np.asarray(out))) and np.all(np.isfinite(np.asarray(tangent)))
+    # with no forcing nothing moves, and a unit shear tangent gives the Einstein
+    # response to first order
+    assert np.max(np.abs(np.asarray(out))) == 0.0
+    assert np.max(np.abs(np.asarray(tangent))) > 0.1
 
 
 # ----------------------------------------------------------------------------

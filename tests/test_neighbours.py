@@ -26,10 +26,12 @@ def _listed(u, radii, L, s, idx, cutoff):
     return {(int(a), int(b)) for a, b, k in zip(np.asarray(g.i), np.asarray(g.j), keep) if k}
 
 
-@pytest.fixture(scope="module")
-def config():
+@pytest.fixture(scope="module", params=[(120, 9.0), (250, 14.0)], ids=["N120", "N250-cells"])
+def config(request):
+    """N = 250 in L = 14 uses jax-md's cell list and is where its Sparse formats
+    scramble pairs under x64 (see neighbours.py)."""
     rng = np.random.default_rng(3)
-    n, L = 120, 9.0
+    n, L = request.param
     u = rng.random((n, 3))
     radii = np.ones(n)
     return u, radii, L
@@ -43,7 +45,7 @@ def test_pairs_match_brute_force_at_every_tilt(config, s):
     nbrs = fns.allocate(jnp.asarray(u), s)
     assert not nb.list_errors(nbrs)["overflow"]
     assert not nb.list_errors(nbrs)["cell_size_too_small"]
-    assert _listed(u, radii, L, s, nbrs.idx, cutoff) == _brute_pairs(u, radii, L, s, cutoff)
+    assert _listed(u, radii, L, s, nb.pairs(nbrs), cutoff) == _brute_pairs(u, radii, L, s, cutoff)
 
 
 def test_minimum_image_distance_is_minimal(config):
@@ -51,7 +53,7 @@ def test_minimum_image_distance_is_minimal(config):
     s = 0.45
     fns = nb.neighbour_fns(L, 2.6, skin=0.3)
     nbrs = fns.allocate(jnp.asarray(u), s)
-    g = nb.pair_geometry(jnp.asarray(u), jnp.asarray(radii), nbrs.idx, L, s, jnp.inf)
+    g = nb.pair_geometry(jnp.asarray(u), jnp.asarray(radii), nb.pairs(nbrs), L, s, jnp.inf)
     x = np.asarray(nb.to_cartesian(jnp.asarray(u), L, s))
     B = np.asarray(nb.box_matrix(L, s))
     real = np.asarray(g.i != g.j)
@@ -89,7 +91,7 @@ def test_rebuild_forced_by_tilt(config):
     # and the pairs are right at the new tilt.
     new = fns.update(u2, 0.2, nbrs, 0.2)
     assert np.array_equal(np.asarray(new.reference_position), np.asarray(u2))
-    assert _listed(np.asarray(u2), radii, L, 0.2, new.idx, cutoff) == _brute_pairs(np.asarray(u2), radii, L, 0.2, cutoff)
+    assert _listed(np.asarray(u2), radii, L, 0.2, nb.pairs(new), cutoff) == _brute_pairs(np.asarray(u2), radii, L, 0.2, cutoff)
 
 
 def test_remap_pair_data_follows_the_pair():

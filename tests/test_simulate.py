@@ -107,3 +107,64 @@ def test_fold_continuity(dense):
     assert int(ea.info["n_contacts"]) == int(eb.info["n_contacts"])
     assert abs(float(ea.obs["eta"]) - float(eb.obs["eta"])) < 1e-6 * abs(float(ea.obs["eta"]))
     np.testing.assert_allclose(np.asarray(ea.v), np.asarray(eb.v), atol=1e-6 * float(jnp.max(jnp.abs(ea.v))))
+
+
+def _pair_scene(contact, hr=5e-3, **kw):
+    L = 12.0
+    phi = 2 * (4.0 / 3.0) * np.pi / L**3
+    scene = Scene(phi=phi, n_particles=2, size_ratio=1.0, small_fraction=1.0, hr=hr, mu=("constant", 1.0), reduced_shear_rate=1.0, contact=contact, friction=contact, **kw)
+    x = np.array([[L / 2 - 2.5, L / 2 + 0.5, L / 2], [L / 2 + 2.5, L / 2 - 0.5, L / 2]])
+    return scene, x
+
+
+def _there_and_back(scene, x, strain):
+    """Shear by +strain then -strain; return the change of the pair separation."""
+    sim = make_simulation(scene)
+    st0 = sim.init(x / scene.box_length)
+    st1, cs1 = sim.advance(st0, sim.params, strain)
+    back = dataclasses.replace(sim.params, gammadot=-jnp.ones_like(sim.params.gammadot))
+    st2, cs2 = sim.advance(st1, back, 0.0)
+    assert abs(float(st2.strain)) < 1e-12
+    L = scene.box_length
+    d0 = np.diff(np.asarray(nb.to_cartesian(st0.u, L, st0.offset)), axis=0)[0]
+    d2 = np.diff(np.asarray(nb.to_cartesian(st2.u, L, st2.offset)), axis=0)[0]
+    return np.abs(d2 - d0).max(), float(cs1.min_gap_over_hr)
+
+
+def test_sheared_pair_without_contact_is_reversible():
+    """Stokes flow is reversible: a smooth pair sheared forward and back returns to
+    its start. The fixed-step scheme is reversible to O(dt) (first-order
+    convergence of the return error), and the first-order error halves with dt."""
+    scene, x = _pair_scene(contact=False, integrator="euler", dt=4e-3)
+    e1, gap = _there_and_back(scene, x, 5.0)
+    assert gap < 20  # the pair interacts: the lubrication range is entered
+    e2, _ = _there_and_back(scene.replace(dt=2e-3), x, 5.0)
+    order = np.log2(e1 / e2)
+    assert 0.85 < order < 1.15, (e1, e2)
+    assert e2 < 0.1
+
+
+def test_sheared_pair_with_rough_contact_is_irreversible():
+    """Roughness breaks the symmetry of the pair trajectory (Blanc et al. 2011): the
+    same pair with asperities (hr = 0.05) does not come back, by far more than the
+    scheme's own return error at the same step."""
+    scene, x = _pair_scene(contact=False, hr=5e-2, integrator="euler", dt=2e-3)
+    smooth, _ = _there_and_back(scene, x, 5.0)
+    rough, gap = _there_and_back(scene.replace(contact=True, friction=True, integrator="implicit"), x, 5.0)
+    assert gap < 1.0  # the asperities touched
+    assert rough > 10 * smooth
+
+
+def test_frictional_viscosity_above_frictionless():
+    """Friction raises the viscosity at phi = 0.45 (paper figure 6: phi_m falls from
+    0.70 at mu = 0 to ~0.58 at mu = 1, so eta_S roughly doubles). Same packing,
+    1.2 strain each, averaged after 0.4."""
+    from jaxsusp.runner import run
+
+    base = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1.0, strain=1.2, output_every=0.1)
+    frictional = run(base, progress=False, steady_from=0.4)
+    frictionless = run(base.replace(mu=("constant", 0.0)), progress=False, steady_from=0.4)
+    ef, e0 = frictional.summary["eta"], frictionless.summary["eta"]
+    assert ef.mean > e0.mean + 2 * np.hypot(ef.stderr, e0.stderr)
+    # The difference is the contact part (tangential forces do the work).
+    assert frictional.summary["eta_contact_tangential"].mean > 0.1 * frictional.summary["eta_contact"].mean

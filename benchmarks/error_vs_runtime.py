@@ -1,0 +1,446 @@
+"""Error of the window-averaged viscosity against wall time, for every integrator.
+
+Sections (select with --sections, default all):
+
+a) fixed-step schemes: ``integrator="implicit"`` (contact springs by linearised
+   backward Euler) and ``"euler"`` (explicit), each at several fixed steps
+   ``scene.dt`` (strain units) and with its automatic step (dt=None);
+b) ``integrator="adaptive"`` (diffrax Tsit5, PID controller) at rtol = 1e-2..1e-6,
+   atol = 1e-4 rtol (so that the Scene default pair rtol = 1e-4, atol = 1e-8 is
+   one point of the sweep);
+c) the statistical error of a strain average against the window length and the
+   wall time it costs (one long implicit run, automatic step).
+
+Deterministic error (a, b). Every run starts from the SAME pre-sheared state
+(phi = 0.45, constant mu = 1, Gamma = 1, N = 40 by default; pre-sheared with the
+implicit scheme, automatic step, so that contacts exist) and integrates the same
+short window of strain (0.05 by default: short enough that trajectories of
+different schemes stay close, i.e. the chaotic divergence does not swamp the
+discretisation error). The observable is the strain-weighted mean viscosity
+over the window, ``cs.mean["eta"]``.
+
+Reference: the implicit run at the smallest step of its ladder (dt_ref). Not the
+adaptive integrator at rtol = 1e-8: (i) it is the most expensive point by far
+(the stiff contact mode makes Tsit5 stability-limited, with many rejections),
+and (ii) its limit is not exactly the fixed-step one: it resets opened springs
+and cuts slipping springs back only at its chunk boundaries (integrators.py),
+so it converges to a slightly different model. Both fixed-step schemes are
+first-order consistent discretisations of the same equations, so they share
+the limit dt -> 0. The reference's own error is estimated by Richardson for a
+first-order scheme, |eta(dt_ref) - eta*| ~ |eta(2 dt_ref) - eta(dt_ref)| (the
+"floor"); points whose error is below 3x the floor are flagged and left out of
+the order fits.
+
+Error = |eta_window - eta_ref|. Observed order: least-squares slope of
+log(error) against log(dt) (log(rtol) for the adaptive runs) over the finite
+points above the floor. A run is "unstable" if it produced NaN/inf or its gap
+fell below 0.2 hr (the asperity wall); such points are kept in the table and
+left out of the fits.
+
+Wall time: best of up to 3 timed calls (repeated while cheap) of the jitted
+``sim.advance`` from the start state; compilation is done by a first call to a
+strain 1e-6 past the start and reported apart. Note: ``scene.dt`` is static
+(closed over by the jitted stepper), so every step size compiles again.
+
+Outputs: results/error_vs_runtime.{json,md} and results/error_vs_runtime.png.
+The machine is shared: timings are noisy (see the load average in the json).
+
+Usage: python benchmarks/error_vs_runtime.py [--sections a b c] [--full]
+       [--n 40] [--window 0.05] [--stat-strain 8]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from _common import RESULTS, advance_to, block, peak_rss_mb, write  # noqa: E402
+from jaxsusp.packing import random_packing  # noqa: E402
+from jaxsusp.scene import Scene  # noqa: E402
+from jaxsusp.simulate import make_simulation  # noqa: E402
+from jaxsusp.stats import block_average  # noqa: E402
+
+GAP_FLOOR = 0.2  # the asperity wall keeps s > 0.2 hr (DESIGN.md)
+
+
+def advance_pieces(sim, start, strain_end, piece, budget_s):
+    """Advance from ``start`` to ``strain_end`` in calls of ``piece`` strain.
+
+    Splitting changes nothing for the fixed-step schemes (the piece is a
+    multiple of every fixed dt used) and is the same for every run of a scheme;
+    it lets a run that exceeds ``budget_s`` stop with what it reached.
+    Returns (start, summary dict, wall_s) where summary holds the strain-weighted
+    mean eta over what was integrated and the worst diagnostics.
+    """
+    p = sim.params
+    g0 = float(start.strain)
+    n = max(int(math.ceil((strain_end - g0) / piece - 1e-9)), 1)
+    acc = dict(eta=0.0, steps=0, rejected=0, finite=True, min_gap_over_hr=math.inf, cg_iterations_max=0,
+               cg_converged=True, reached=g0)
+    st, wall = start, 0.0
+    for k in range(n):
+        target = strain_end if k == n - 1 else g0 + (k + 1) * piece
+        t0 = time.perf_counter()
+        st0, st_new, cs = advance_to(sim, st, p, target)
+        block((st_new, cs))
+        dwall = time.perf_counter() - t0
+        if st0 is not st:
+            if k == 0:
+                start = st0
+            # A reallocation recompiled: time the call again.
+            t0 = time.perf_counter()
+            _, st_new, cs = advance_to(sim, st0, p, target)
+            block((st_new, cs))
+            dwall = time.perf_counter() - t0
+        wall += dwall
+        dg = float(st_new.strain) - float(st.strain)
+        acc["eta"] += float(cs.mean["eta"]) * dg
+        acc["steps"] += int(cs.steps)
+        acc["rejected"] += int(cs.rejected)
+        acc["finite"] &= bool(cs.finite)
+        acc["min_gap_over_hr"] = min(acc["min_gap_over_hr"], float(cs.min_gap_over_hr))
+        acc["cg_iterations_max"] = max(acc["cg_iterations_max"], int(cs.max_iterations))
+        acc["cg_converged"] &= bool(cs.all_converged)
+        st = st_new
+        acc["reached"] = float(st.strain)
+        if not bool(cs.finite) or wall > budget_s:
+            break
+    acc["eta"] = acc["eta"] / (acc["reached"] - g0) if acc["reached"] > g0 else float("nan")
+    acc["complete"] = acc["reached"] >= strain_end - 1e-9
+    return start, acc, wall
+
+
+def timed_window(sim, start, strain_end, piece, budget_s, min_total_s=3.0, max_repeat=3):
+    """Compile, then time the window from ``start`` (best of up to ``max_repeat`` while cheap).
+
+    Returns (start, summary, best_wall_s, compile_s, repeats)."""
+    t0 = time.perf_counter()
+    start, _, cs = advance_to(sim, start, sim.params, float(start.strain) + 1e-6)
+    block(cs)
+    compile_s = time.perf_counter() - t0
+    walls = []
+    while True:
+        start, acc, wall = advance_pieces(sim, start, strain_end, piece, budget_s)
+        walls.append(wall)
+        if not acc["complete"] or len(walls) >= max_repeat or sum(walls) > min_total_s:
+            break
+    return start, acc, min(walls), compile_s, len(walls)
+
+
+def run_case(scene, start, strain_end, label, value, piece, budget_s):
+    sim = make_simulation(scene)
+    start, acc, wall, compile_s, reps = timed_window(sim, start, strain_end, piece, budget_s)
+    row = dict(
+        scheme=label,
+        dt=scene.dt,
+        rtol=scene.rtol if scene.integrator == "adaptive" else None,
+        atol=scene.atol if scene.integrator == "adaptive" else None,
+        value=value,
+        wall_s=wall,
+        compile_s=compile_s,
+        repeats=reps,
+        **acc,
+    )
+    row["unstable"] = (not row["finite"]) or (not math.isfinite(row["eta"])) or row["min_gap_over_hr"] < GAP_FLOOR
+    print(f"  {label:9s} {'rtol' if scene.integrator == 'adaptive' else 'dt'}={value!s:>10} steps={row['steps']:6d} "
+          f"rej={row['rejected']:5d} wall={wall:7.2f}s compile={compile_s:5.1f}s eta={row['eta']!r} "
+          f"gap/hr={row['min_gap_over_hr']:.3f}" + ("" if row["complete"] else f" OVER BUDGET at strain {row['reached']:.4g}"),
+          flush=True)
+    return start, row
+
+
+def fit_order(xs, errs):
+    """Least-squares slope of log(err) against log(x); nan with fewer than 2 points."""
+    xs, errs = np.asarray(xs, float), np.asarray(errs, float)
+    if xs.size < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(xs), np.log(errs), 1)[0])
+
+
+def presheared_state(base, preshear):
+    """The common start: a random packing sheared to ``preshear`` (implicit, automatic step)."""
+    x, _ = random_packing(base)
+    sim = make_simulation(base.replace(integrator="implicit", dt=None))
+    st = sim.init(x / base.box_length)
+    t0 = time.perf_counter()
+    _, st, cs = advance_to(sim, st, sim.params, preshear)
+    block(st)
+    if not bool(cs.finite):
+        raise RuntimeError("the pre-shear run is not finite")
+    ev = sim.evaluate(st, sim.params)
+    info = dict(preshear=preshear, steps=int(cs.steps), wall_s=time.perf_counter() - t0,
+                n_contacts=int(ev.info["n_contacts"]), eta_now=float(ev.obs["eta"]))
+    print(f"pre-shear to {preshear}: {info}", flush=True)
+    return st, info
+
+
+def deterministic(base, start, window, implicit_dts, euler_dts, rtols, piece, budget_s, fixed_step=True):
+    """Sections a (fixed_step: both ladders and automatic steps) and b (rtols).
+
+    Without section a only the two smallest implicit steps run (the reference
+    and its Richardson partner)."""
+    g0 = float(start.strain)
+    end = g0 + window
+    rows = []
+    for dt in implicit_dts if fixed_step else sorted(implicit_dts)[:2]:
+        start, r = run_case(base.replace(integrator="implicit", dt=dt), start, end, "implicit", dt, piece, budget_s)
+        rows.append(r)
+    if fixed_step:
+        start, r = run_case(base.replace(integrator="implicit", dt=None), start, end, "implicit", None, piece, budget_s)
+        rows.append(r)
+        for dt in euler_dts:
+            start, r = run_case(base.replace(integrator="euler", dt=dt), start, end, "euler", dt, piece, budget_s)
+            rows.append(r)
+        start, r = run_case(base.replace(integrator="euler", dt=None), start, end, "euler", None, piece, budget_s)
+        rows.append(r)
+    for rtol in rtols:
+        start, r = run_case(base.replace(integrator="adaptive", dt=None, rtol=rtol, atol=1e-4 * rtol), start, end, "adaptive", rtol, piece, budget_s)
+        rows.append(r)
+
+    imp = sorted((r for r in rows if r["scheme"] == "implicit" and r["dt"] is not None), key=lambda r: r["dt"])
+    if len(imp) < 2 or any(r["unstable"] or not r["complete"] for r in imp[:2]):
+        raise RuntimeError("the reference ladder (two smallest implicit steps) is missing or unstable")
+    ref, ref2 = imp[0], imp[1]
+    eta_ref = ref["eta"]
+    # First-order Richardson estimate of the reference's own error (halving factor ref2/ref).
+    ratio = ref2["dt"] / ref["dt"]
+    floor = abs(ref2["eta"] - eta_ref) / (ratio - 1.0)
+    for r in rows:
+        r["is_reference"] = r is ref
+        r["error"] = abs(r["eta"] - eta_ref) if math.isfinite(r["eta"]) else float("nan")
+        r["rel_error"] = r["error"] / abs(eta_ref)
+        r["above_floor"] = (not r["is_reference"]) and r["error"] > 3.0 * floor
+        r["usable"] = r["complete"] and not r["unstable"]
+    orders = {}
+    for scheme, key in (("implicit", "dt"), ("euler", "dt"), ("adaptive", "rtol")):
+        pts = [r for r in rows if r["scheme"] == scheme and r[key] is not None and r["usable"] and r["above_floor"]]
+        orders[scheme] = dict(order=fit_order([r[key] for r in pts], [r["error"] for r in pts]), n_points=len(pts), against=key)
+        # Error against wall time too (how fast the error falls per second spent).
+        orders[scheme]["slope_error_vs_wall"] = fit_order([r["wall_s"] for r in pts], [r["error"] for r in pts])
+    return rows, dict(eta_ref=eta_ref, ref_dt=ref["dt"], ref_floor=floor, window=window, start_strain=g0, orders=orders)
+
+
+def statistical(base, start, total, discard, windows_wanted, chunk=0.01):
+    """One long implicit (automatic step) run in chunks of ``chunk`` strain."""
+    sim = make_simulation(base.replace(integrator="implicit", dt=None))
+    p = sim.params
+    g0 = float(start.strain)
+    t0 = time.perf_counter()
+    start, _, cs = advance_to(sim, start, p, g0 + 1e-6)
+    block(cs)
+    compile_s = time.perf_counter() - t0
+    st = start
+    etas, walls, steps = [], [], []
+    n_chunks = int(round(total / chunk))
+    for k in range(n_chunks):
+        t1 = time.perf_counter()
+        _, st, cs = advance_to(sim, st, p, g0 + (k + 1) * chunk)
+        block(st)
+        walls.append(time.perf_counter() - t1)
+        if not bool(cs.finite):
+            raise RuntimeError(f"the long run went non-finite near strain {g0 + (k + 1) * chunk}")
+        etas.append(float(cs.mean["eta"]))
+        steps.append(int(cs.steps))
+        if (k + 1) % max(n_chunks // 10, 1) == 0:
+            print(f"  long run: strain {g0 + (k + 1) * chunk:.2f}, {sum(walls):.1f} s", flush=True)
+    etas, walls = np.asarray(etas), np.asarray(walls)
+    skip = int(round(discard / chunk))
+    eta_s, wall_s = etas[skip:], walls[skip:]
+    wall_per_strain = wall_s.sum() / (eta_s.size * chunk)
+    steady = eta_s.size * chunk
+    rows = []
+    for w in windows_wanted:
+        n = int(round(w / chunk))
+        if n < 2 or n > eta_s.size:
+            continue
+        ba = block_average(eta_s[:n])
+        m = eta_s.size // n
+        means = eta_s[: m * n].reshape(m, n).mean(1)
+        spread = float(np.std(means, ddof=1)) if m >= 4 else float("nan")
+        rows.append(dict(window=n * chunk, samples=n, block_stderr=ba.stderr, block_converged=bool(ba.converged),
+                         block_size=ba.block_size, n_windows=m, window_spread=spread,
+                         wall_s=n * chunk * wall_per_strain, mean=ba.mean))
+    ok = [r for r in rows if math.isfinite(r["window_spread"]) and r["window"] >= 0.2]
+    slope = fit_order([r["window"] for r in ok], [r["window_spread"] for r in ok])
+    full = block_average(eta_s)
+    info = dict(total_strain=total, discarded=discard, steady_strain=steady, chunk=chunk, compile_s=compile_s,
+                wall_per_strain_s=wall_per_strain, steps_per_strain=float(np.sum(steps[skip:]) / steady),
+                eta_mean=full.mean, eta_stderr=full.stderr, eta_stderr_converged=bool(full.converged),
+                slope_spread_vs_window=slope)
+    return rows, info, etas
+
+
+def plot(det_rows, det_info, stat_rows, stat_info, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    colours = {"implicit": "C0", "euler": "C1", "adaptive": "C2"}
+    if det_rows:
+        floor = det_info["ref_floor"]
+        ax = axes[0]
+        for scheme in ("implicit", "euler"):
+            pts = [r for r in det_rows if r["scheme"] == scheme and r["dt"] is not None and not r["is_reference"]]
+            good = [r for r in pts if r["usable"]]
+            bad = [r for r in pts if r["unstable"]]
+            o = det_info["orders"][scheme]["order"]
+            ax.loglog([r["dt"] for r in good], [max(r["error"], 1e-16) for r in good], "o-", color=colours[scheme], label=f"{scheme} (order {o:.2f})")
+            for r in bad:
+                ax.axvline(r["dt"], color=colours[scheme], ls=":", lw=1)
+        ax.axhline(3 * floor, color="k", ls="--", lw=0.8, label="3 x reference floor")
+        ax.set_xlabel("fixed step dt (strain)")
+        ax.set_ylabel("|eta_window - eta_ref|")
+        ax.set_title(f"error vs step (window {det_info['window']}; dotted: unstable dt)")
+        ax.legend(fontsize=8)
+        ax = axes[1]
+        for scheme in ("implicit", "euler", "adaptive"):
+            key = "rtol" if scheme == "adaptive" else "dt"
+            pts = sorted((r for r in det_rows if r["scheme"] == scheme and r[key] is not None and r["usable"] and not r["is_reference"]), key=lambda r: r["wall_s"])
+            ax.loglog([r["wall_s"] for r in pts], [max(r["error"], 1e-16) for r in pts], "o-", color=colours[scheme], label=scheme + (" (rtol)" if scheme == "adaptive" else " (fixed dt)"))
+            auto = [r for r in det_rows if r["scheme"] == scheme and scheme != "adaptive" and r["dt"] is None and r["usable"]]
+            for r in auto:
+                ax.loglog([r["wall_s"]], [max(r["error"], 1e-16)], "*", ms=14, color=colours[scheme], label=f"{scheme} automatic step")
+        ax.axhline(3 * floor, color="k", ls="--", lw=0.8)
+        ax.set_xlabel("wall time of the window (s, compile excluded)")
+        ax.set_ylabel("|eta_window - eta_ref|")
+        ax.set_title("deterministic error vs wall time")
+        ax.legend(fontsize=8)
+    if stat_rows:
+        ax = axes[2]
+        ws = np.array([r["window"] for r in stat_rows])
+        ax.loglog([r["wall_s"] for r in stat_rows], [r["block_stderr"] for r in stat_rows], "s-", color="C3", label="block-averaged stderr of one window")
+        sp = [(r["wall_s"], r["window_spread"]) for r in stat_rows if math.isfinite(r["window_spread"])]
+        if sp:
+            ax.loglog(*zip(*sp), "^-", color="C4", label="spread of independent window means")
+        top = ax.twiny()
+        top.set_xscale("log")
+        top.set_xlim(np.array(ax.get_xlim()) / stat_info["wall_per_strain_s"])
+        top.set_xlabel("window length (strain)")
+        if det_rows:
+            auto = [r for r in det_rows if r["scheme"] == "implicit" and r["dt"] is None]
+            for r in auto:
+                ax.axhline(r["error"], color="C0", ls="--", lw=0.8, label="implicit auto-step error (window %.2g)" % det_info["window"])
+        ax.set_xlabel("wall time (s) of the window, implicit automatic step")
+        ax.set_ylabel("statistical error of eta")
+        ax.set_title(f"statistical error (N = {stat_info.get('n', '?')})", pad=28)
+        ax.legend(fontsize=8)
+        del ws
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def fmt(v, spec=".3g"):
+    if v is None:
+        return "auto"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return format(v, spec)
+    return str(v)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sections", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
+    ap.add_argument("--full", action="store_true", help="bigger: N = 60, window 0.1, longer ladders, strain 40")
+    ap.add_argument("--n", type=int, default=None)
+    ap.add_argument("--phi", type=float, default=0.45)
+    ap.add_argument("--window", type=float, default=None)
+    ap.add_argument("--preshear", type=float, default=0.2)
+    ap.add_argument("--stat-strain", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--piece", type=float, default=0.01, help="strain per jitted call inside a window")
+    ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 240, full 1800)")
+    args = ap.parse_args()
+    full = args.full
+    n = args.n or (60 if full else 40)
+    window = args.window or (0.1 if full else 0.05)
+    stat_strain = args.stat_strain or (40.0 if full else 8.0)
+    implicit_dts = [2e-3 * 2.0**-k for k in range(10 if full else 8)]
+    euler_dts = [1e-4, 4e-5, 2e-5, 1e-5] + ([5e-6, 2.5e-6] if full else [])
+    rtols = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6] + ([1e-7] if full else [])
+    args.budget = args.budget or (1800.0 if full else 240.0)
+
+    base = Scene(phi=args.phi, n_particles=n, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=args.seed)
+    print(base.describe(), flush=True)
+    t_all = time.perf_counter()
+    start, pre = presheared_state(base, args.preshear)
+    det_rows, det_info, stat_rows, stat_info = [], {}, [], {}
+    timings = {}
+    if "a" in args.sections or "b" in args.sections:
+        t0 = time.perf_counter()
+        det_rows, det_info = deterministic(base, start, window, implicit_dts, euler_dts,
+                                           rtols if "b" in args.sections else [], args.piece, args.budget,
+                                           fixed_step="a" in args.sections)
+        timings["deterministic_s"] = time.perf_counter() - t0
+    if "c" in args.sections:
+        t0 = time.perf_counter()
+        wanted = [0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
+        stat_rows, stat_info, series = statistical(base, start, stat_strain, 1.0, wanted + [stat_strain - 1.0])
+        stat_info["n"] = n
+        timings["statistical_s"] = time.perf_counter() - t0
+
+    lines = [f"Scene: phi = {args.phi}, N = {n}, constant mu = 1, Gamma = 1, rate control; start: pre-sheared "
+             f"to strain {args.preshear} ({pre['n_contacts']} contacts). Timings: best of up to 3 calls, compile excluded; "
+             f"2 shared cores (load average at the end {os.getloadavg()[0]:.1f}): noisy."]
+    if det_rows:
+        o = det_info["orders"]
+        lines += ["", f"## Deterministic error, window {window} strain from strain {det_info['start_strain']:.3g}", "",
+                  f"Reference: implicit, dt = {det_info['ref_dt']:.4g}: eta_ref = {det_info['eta_ref']:.10g}; "
+                  f"its Richardson error estimate (floor) = {det_info['ref_floor']:.2e}. "
+                  "Errors below 3 x floor are marked '(floor)' and not fitted.", "",
+                  "| scheme | dt or rtol | steps | rejected | wall (s) | compile (s) | eta_window | abs error | rel error | min gap/hr | max CG it | stable, complete |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in det_rows:
+            v = r["rtol"] if r["scheme"] == "adaptive" else r["dt"]
+            if r["is_reference"]:
+                err = "reference"
+            elif not r["complete"]:
+                err = "-"
+            else:
+                err = fmt(r["error"], ".2e") + ("" if r["above_floor"] or r["unstable"] else " (floor)")
+            stable = ("UNSTABLE" if r["unstable"] else "yes") + ("" if r["complete"] else f", over budget at strain {r['reached']:.4g}")
+            lines.append(f"| {r['scheme']} | {fmt(v, '.4g')} | {r['steps']} | {r['rejected']} | {r['wall_s']:.3g} | {r['compile_s']:.3g} | "
+                         f"{fmt(r['eta'], '.8g')} | {err} | {fmt(r['rel_error'], '.1e')} | {r['min_gap_over_hr']:.3f} | {r['cg_iterations_max']} | "
+                         f"{stable} |")
+        lines += ["", "Observed convergence orders (log-log slopes over the stable points above the floor):", "",
+                  "| scheme | order | against | points | slope of error vs wall time |", "|---|---|---|---|---|"]
+        for k, v in o.items():
+            lines.append(f"| {k} | {v['order']:.2f} | {v['against']} | {v['n_points']} | {v['slope_error_vs_wall']:.2f} |")
+    if stat_rows:
+        lines += ["", f"## Statistical error (implicit, automatic step; {stat_info['total_strain']} strain, first "
+                  f"{stat_info['discarded']} discarded; {stat_info['wall_per_strain_s']:.3g} s and "
+                  f"{stat_info['steps_per_strain']:.0f} steps per strain unit)", "",
+                  f"Mean over the whole steady part: eta = {stat_info['eta_mean']:.4g} +- {stat_info['eta_stderr']:.2g} "
+                  f"(block average, plateau {'reached' if stat_info['eta_stderr_converged'] else 'NOT reached'}). "
+                  f"Slope of the window spread against window length (>= 0.2): {stat_info['slope_spread_vs_window']:.2f} "
+                  "(-1/2 once windows exceed the correlation strain).", "",
+                  "| window (strain) | wall (s) | block stderr | plateau | spread of window means | windows |", "|---|---|---|---|---|---|"]
+        for r in stat_rows:
+            lines.append(f"| {r['window']:.3g} | {r['wall_s']:.3g} | {r['block_stderr']:.3g} | {fmt(r['block_converged'])} | "
+                         f"{fmt(r['window_spread'])} | {r['n_windows']} |")
+    lines += ["", f"Total {time.perf_counter() - t_all:.0f} s; peak RSS {peak_rss_mb():.0f} MiB."]
+    table = "\n".join(lines)
+    os.makedirs(RESULTS, exist_ok=True)
+    png = os.path.join(RESULTS, "error_vs_runtime.png")
+    plot(det_rows, det_info, stat_rows, stat_info, png)
+    payload = dict(scene=base.to_dict(), preshear=pre, deterministic=det_rows, deterministic_info=det_info,
+                   statistical=stat_rows, statistical_info=stat_info, timings=timings, load_average=os.getloadavg(),
+                   plot=os.path.relpath(png, RESULTS))
+    if "c" in args.sections:
+        payload["statistical_series_eta"] = [float(v) for v in series]
+    write("error_vs_runtime", payload, table + "\n\n![error vs runtime](error_vs_runtime.png)")
+
+
+if __name__ == "__main__":
+    main()

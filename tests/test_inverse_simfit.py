@@ -1,0 +1,247 @@
+"""Simulation-based fit (inverse.simfit): forward-mode derivatives of short windows against
+central finite differences with common random numbers, the ensemble error, a round-trip
+recovery of Lc, the closure calibration (the 1.69 of eq. 3.4/3.5), and bad input.
+
+Tiny scenes (N = 30, strain windows of a few 1e-2 at a fixed step) so that the default
+run stays well inside the suite's budget; the stress-control identity is @slow.
+"""
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from inverse import simfit as sf
+from jaxsusp.closure import TABLE3, viscosity_vs_rate, viscosity_vs_stress
+from jaxsusp.friction import brizmer_law, constant
+from jaxsusp.scene import Scene
+
+# One Simulation serves every rate-controlled point below (Gamma enters through Params).
+SCENE = Scene(phi=0.45, n_particles=30, mu=("brizmer",), reduced_shear_rate=1.0, dt=1e-3)
+GAMMAS = (0.3, 3.0)
+WINDOW, RELAX = 0.03, 0.01
+
+
+@pytest.fixture(scope="module")
+def ensembles():
+    """Two flow-curve points (Gamma = 0.3 and 3), two pre-sheared members each."""
+    return [sf.presheared_ensemble(SCENE.replace(reduced_shear_rate=g), 2, 0.2, seed0=10 * i)
+            for i, g in enumerate(GAMMAS)]
+
+
+def test_members_share_one_simulation_and_shapes(ensembles):
+    a, b = ensembles
+    assert a.simulation is b.simulation
+    caps = {s.nbrs.idx.shape for e in ensembles for s in e.states}
+    assert len(caps) == 1, caps
+    # Pre-sheared to the requested strain at the scene's own Lc = 6 pi / Gamma (eq. 2.12).
+    for e, g in zip(ensembles, GAMMAS):
+        assert all(abs(float(s.strain) - 0.2) < 1e-9 for s in e.states)
+        assert abs(float(e.params.lc) - 6 * math.pi / g) < 1e-12
+        assert e.preshear_eta.shape == (2, 4) and np.all(np.isfinite(e.preshear_eta))
+
+
+def test_forward_mode_matches_central_differences_with_common_random_numbers(ensembles):
+    """d<eta>/d ln Lc, d<eta>/d ln delta_c (and <mu>) of every member: jvp vs central
+    differences from the SAME start states, h = 1e-5 in ln p, fixed dt. Agreement to
+    1e-4 relative is required (measured: ~1e-6 or better)."""
+    e = ensembles[1]
+    wrt, obs = ("log_lc", "log_delta_c"), ("eta", "mu_mean")
+    check = sf.finite_difference_check(e, window=WINDOW, relax=RELAX, wrt=wrt, observables=obs, h=1e-5)
+    assert check.jacobian.shape == (2, 2, 2)
+    # Not a trivial pass: d<eta>/d ln Lc is a sizeable fraction of <eta> (shear thinning).
+    assert np.all(np.abs(check.jacobian[:, 0, 0]) > 1e-2), check.jacobian
+    assert check.max_rel_error < 1e-4, check.rel_error
+    assert np.all(check.mean_rel_error < 1e-4)
+
+
+def test_round_trip_recovers_lc_within_its_error(ensembles):
+    """Targets made by the simulator at Lc = 1.5 Lc_ref from the same start states
+    (common random numbers); the fit from Lc_ref recovers ln 1.5 within its reported
+    error (and, being the same protocol and states, to much better than that)."""
+    theta_true = np.array([math.log(1.5)])
+    target = np.array([
+        sf.window_response(e, sf.params_at(e.params, ("log_lc",), theta_true), WINDOW, relax=RELAX,
+                           wrt=(), observables=("eta",)).value[0]
+        for e in ensembles])
+    fit = sf.fit_contact_parameters(ensembles, target, 0.02 * target, wrt=("log_lc",),
+                                    window=WINDOW, relax=RELAX, max_iter=6)
+    assert fit.converged
+    err = abs(fit.theta[0] - theta_true[0])
+    assert err < fit.stderr[0], (fit.theta, fit.stderr)
+    assert err < 0.02, fit.summary()
+    assert abs(fit.lc_ratio - 1.5) < 0.03
+    # Each gradient used is checked against central differences (CRN) at the optimum.
+    assert fit.gradient_check is not None
+    assert max(c.max_rel_error for c in fit.gradient_check) < 1e-4
+    note = fit.identifiability["log_lc"]
+    assert note["sigma_log"] == pytest.approx(fit.stderr[0])
+    assert note["change_for_factor_2"] == pytest.approx(2 ** note["max_abs_sensitivity"] - 1)
+    # One compilation of the tangent window and of the primal advance for everything above.
+    sim = ensembles[0].simulation
+    assert sf._tangent_advance(sim)._cache_size() == 1
+    assert sim.advance._cache_size() == 1
+
+
+def test_surrogate_bookkeeping(ensembles):
+    """Rate control: the reduced stress recorded is the window average of eta_S Gamma
+    at the imposed Gamma = 6 pi/Lc, i.e. exactly Gamma x <eta>."""
+    s = sf.flow_curve_surrogate(ensembles, WINDOW, relax=RELAX, observables=("eta", "mu_mean"))
+    np.testing.assert_allclose(s.reduced_shear_rate, GAMMAS, rtol=1e-12)
+    np.testing.assert_allclose(s.reduced_stress, np.asarray(GAMMAS) * s.values["eta"], rtol=1e-9)
+    assert s.budget_member_strain == pytest.approx(2 * 2 * (WINDOW + RELAX))
+    cal = sf.calibrate_closure(s, free=("stress_scale",))
+    assert cal.values[0] > 0 and np.isfinite(cal.stderr[0]) and cal.dof == 1
+
+
+def test_ensemble_error_shrinks_as_one_over_sqrt_m():
+    """32 independent members (different packing seeds), one short window each: the
+    standard error pooled over disjoint sub-ensembles of m = 4, 8, 16, 32 members falls
+    as m^-1/2. Bounds from Monte Carlo of the same statistic on 32 independent normal,
+    Student-t(3) and lognormal samples: slope in [-0.557, -0.28] with probability 1 - 2e-4."""
+    e = sf.presheared_ensemble(SCENE, 32, 0.0, seed0=1000)
+    r = sf.window_response(e, None, 0.01, wrt=(), observables=("eta",))
+    x = r.member_values[:, 0]
+    assert np.unique(np.round(x, 12)).size == 32  # independent members, not copies
+    ms = (4, 8, 16, 32)
+    pooled = []
+    for m in ms:
+        groups = [e.subset(range(k, k + m)) for k in range(0, 32, m)]
+        se = [float(np.std(x[k:k + m], ddof=1) / math.sqrt(m)) for k in range(0, 32, m)]
+        assert [g.n_members for g in groups] == [m] * (32 // m)
+        pooled.append(math.sqrt(np.mean(np.square(se))))
+    assert pooled[-1] == pytest.approx(r.stderr[0], rel=1e-12)
+    slope = np.polyfit(np.log(ms), np.log(pooled), 1)[0]
+    assert -0.6 < slope < -0.3, (slope, pooled)
+
+
+# --------------------------------------------------------------------------- closure calibration
+def _synthetic_surrogate(reduced_stress, stress_scale, law, control="stress", phi=0.45, rel_err=0.02):
+    """Surrogate points made by the closure itself (eq. 3.3) at a known stress_scale."""
+    closure = dataclasses.replace(TABLE3, stress_scale=stress_scale)
+    sig = np.asarray(reduced_stress, float)
+    eta = np.asarray(viscosity_vs_stress(phi, jnp.asarray(sig), law, closure))
+    mu = np.asarray(law.mu(jnp.asarray(sig / stress_scale), 1.0))
+    n = sig.size
+    return sf.Surrogate(
+        phi=np.full(n, phi), control=(control,) * n, reduced_shear_rate=sig / eta, reduced_stress=sig,
+        laws=(law,) * n, values={"eta": eta, "mu_mean": mu},
+        stderr={"eta": rel_err * eta, "mu_mean": rel_err * mu},
+        jacobian={}, jacobian_stderr={}, wrt=(), responses=(), budget_member_strain=0.0, wall_s=0.0)
+
+
+@pytest.mark.parametrize("control", ["stress", "rate"])
+def test_calibrate_closure_recovers_stress_scale(control):
+    """Points from eq. 3.3 with stress_scale = 2.5 (Brizmer law, eq. 2.11) are fitted back
+    exactly, whether given as stress-controlled (viscosity_vs_stress) or rate-controlled
+    points (viscosity_vs_rate at Gamma = Sigma/eta); the error follows from the weights."""
+    s = _synthetic_surrogate(np.logspace(-1, 1, 5), 2.5, brizmer_law(), control=control)
+    cal = sf.calibrate_closure(s, free=("stress_scale",))
+    assert cal.converged
+    assert cal.values[0] == pytest.approx(2.5, rel=1e-7)
+    assert cal.chi2 < 1e-10
+    # Linear error propagation by hand: sigma(ln s) = 1/|A|, A = (d ln eta/d ln s)/sigma_ln,
+    # the derivative taken at the imposed variable: Sigma (stress) or Gamma (rate) fixed.
+    h = 1e-6
+
+    def log_eta(scale):
+        closure = dataclasses.replace(TABLE3, stress_scale=scale)
+        if control == "stress":
+            return np.log(np.asarray(viscosity_vs_stress(0.45, jnp.asarray(s.reduced_stress), brizmer_law(), closure)))
+        return np.log(np.asarray(viscosity_vs_rate(0.45, jnp.asarray(s.reduced_shear_rate), brizmer_law(), closure)))
+
+    a = (log_eta(2.5 * math.exp(h)) - log_eta(2.5 * math.exp(-h))) / (2 * h) / 0.02
+    assert cal.stderr[0] == pytest.approx(2.5 / math.sqrt(a @ a), rel=1e-4)
+
+
+def test_calibrate_closure_from_mean_friction():
+    """Eq. 3.4 against <mu>: mu_mean = law(eta_S Gamma / stress_scale) gives stress_scale back."""
+    s = _synthetic_surrogate(np.logspace(-1, 1, 4), 1.69, brizmer_law())
+    cal = sf.calibrate_closure(s, free=("stress_scale",), observable="mu_mean",
+                               closure=dataclasses.replace(TABLE3, stress_scale=1.0))
+    assert cal.values[0] == pytest.approx(1.69, rel=1e-7)
+
+
+def test_stress_scale_not_identified_on_the_plateau():
+    """At reduced stresses ~1e8 mu_eff sits on its plateau 0.27 (eq. 2.11), so the viscosity
+    no longer depends on the 1.69: J^T W J is singular and the error is reported as such."""
+    s = _synthetic_surrogate(np.array([1e8, 3e8, 1e9]), 1.69, brizmer_law())
+    cal = sf.calibrate_closure(s, free=("stress_scale",))
+    assert cal.identifiability["singular"] or cal.stderr[0] > 1e3 * cal.values[0]
+
+
+def test_calibrate_table3_with_stress_scale():
+    """Two fields at once (stress_scale and phi_m_inf) from points spanning the thinning."""
+    law = brizmer_law()
+    true = dataclasses.replace(TABLE3, stress_scale=2.0, phi_m_inf=0.56)
+    sig = np.logspace(-2, 2, 7)
+    eta = np.asarray(viscosity_vs_stress(0.5, jnp.asarray(sig), law, true))
+    s = sf.Surrogate(phi=np.full(7, 0.5), control=("stress",) * 7, reduced_shear_rate=sig / eta,
+                     reduced_stress=sig, laws=(law,) * 7, values={"eta": eta}, stderr={"eta": 0.01 * eta},
+                     jacobian={}, jacobian_stderr={}, wrt=(), responses=(), budget_member_strain=0.0, wall_s=0.0)
+    cal = sf.calibrate_closure(s, free=("stress_scale", "phi_m_inf"))
+    np.testing.assert_allclose(cal.values, [2.0, 0.56], rtol=1e-6)
+    assert cal.closure.stress_scale == pytest.approx(2.0, rel=1e-6)
+
+
+# --------------------------------------------------------------------------- bad input
+def test_bad_input_errors(ensembles):
+    e = ensembles[0]
+    with pytest.raises(ValueError, match="dt"):
+        sf.presheared_ensemble(SCENE.replace(dt=None), 2, 0.1)
+    with pytest.raises(ValueError, match="n_members"):
+        sf.presheared_ensemble(SCENE, 1, 0.1)
+    with pytest.raises(ValueError, match="preshear_strain"):
+        sf.presheared_ensemble(SCENE, 2, -0.1)
+    with pytest.raises(ValueError, match="integrator"):
+        sf.presheared_ensemble(SCENE.replace(integrator="adaptive"), 2, 0.1)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        sf.window_response(e, wrt=("log_mu",))
+    with pytest.raises(ValueError, match="stress-controlled"):
+        sf.window_response(e, wrt=("log_stress",))
+    with pytest.raises(ValueError, match="string"):
+        sf.window_response(e, wrt="log_lc")
+    with pytest.raises(ValueError, match="shorter than one step"):
+        sf.window_response(e, window=1e-4)
+    with pytest.raises(ValueError, match="observables"):
+        sf.window_response(e, observables=("viscosity",))
+    with pytest.raises(ValueError, match="Ensemble"):
+        sf.window_response(object())
+    with pytest.raises(ValueError, match="shape"):
+        sf.fit_contact_parameters(ensembles, [10.0], [0.1])
+    with pytest.raises(ValueError, match="> 0"):
+        sf.fit_contact_parameters(ensembles, [10.0, -1.0], [0.1, 0.1])
+    with pytest.raises(ValueError, match="unknown parameter"):
+        sf.fit_contact_parameters(ensembles, [10.0, 10.0], [0.1, 0.1], wrt=("log_stress",))
+    with pytest.raises(ValueError, match="theta0"):
+        sf.fit_contact_parameters(ensembles, [10.0, 10.0], [0.1, 0.1], theta0=[0.0, 0.0])
+    with pytest.raises(ValueError, match="at least one"):
+        sf.fit_contact_parameters([], [], [])
+    with pytest.raises(ValueError, match="sequence of Ensemble"):
+        sf.fit_contact_parameters(e, [10.0], [0.1])
+    s = _synthetic_surrogate(np.logspace(-1, 1, 3), 1.69, brizmer_law())
+    with pytest.raises(ValueError, match="closure fields"):
+        sf.calibrate_closure(s, free=("phi_max",))
+    with pytest.raises(ValueError, match="only stress_scale"):
+        sf.calibrate_closure(s, free=("phi_m0",), observable="mu_mean")
+    with pytest.raises(ValueError, match="cannot be fitted"):
+        sf.calibrate_closure(s, free=("stress_scale", "phi_m0", "phi_m_inf", "x_p"))
+    c = _synthetic_surrogate(np.logspace(-1, 1, 3), 1.69, constant(0.5))
+    with pytest.raises(ValueError, match="constant friction law"):
+        sf.calibrate_closure(c, observable="mu_mean")
+
+
+# --------------------------------------------------------------------------- slow
+@pytest.mark.slow
+def test_stress_control_similarity_identity():
+    """Stress control: eta_S depends on Sigma_12 and Lc only through Sigma_12/Sigma_c
+    (inertia-free dynamics in strain, eq. 3.3), so d<eta>/d ln Lc = -d<eta>/d ln Sigma_12.
+    Both come from forward mode and are checked against central differences (CRN)."""
+    scene = Scene(phi=0.45, n_particles=30, mu=("brizmer",), control="stress", reduced_stress=3.0, dt=1e-3)
+    e = sf.presheared_ensemble(scene, 2, 0.2, seed0=50)
+    wrt = ("log_lc", "log_stress")
+    check = sf.finite_difference_check(e, window=WINDOW, relax=RELAX, wrt=wrt, observables=("eta",))
+    assert check.max_rel_error < 1e-4
+    j = check.jacobian[:, 0, :]
+    np.testing.assert_allclose(j[:, 0], -j[:, 1], rtol=1e-6, atol=1e-9 * np.abs(j).max())
