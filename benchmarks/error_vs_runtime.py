@@ -204,27 +204,49 @@ def deterministic(base, start, window, implicit_dts, euler_dts, rtols, piece, bu
         start, r = run_case(base.replace(integrator="adaptive", dt=None, rtol=rtol, atol=1e-4 * rtol), start, end, "adaptive", rtol, piece, budget_s)
         rows.append(r)
 
-    imp = sorted((r for r in rows if r["scheme"] == "implicit" and r["dt"] is not None), key=lambda r: r["dt"])
-    if len(imp) < 2 or any(r["unstable"] or not r["complete"] for r in imp[:2]):
-        raise RuntimeError("the reference ladder (two smallest implicit steps) is missing or unstable")
-    ref, ref2 = imp[0], imp[1]
-    eta_ref = ref["eta"]
-    # First-order Richardson estimate of the reference's own error (halving factor ref2/ref).
-    ratio = ref2["dt"] / ref["dt"]
-    floor = abs(ref2["eta"] - eta_ref) / (ratio - 1.0)
+    return rows
+
+
+def richardson(rows, scheme):
+    """First-order Richardson extrapolation from the two smallest usable fixed steps
+    of ``scheme``: eta* = eta(h1) + (eta(h1) - eta(h2)) h1 / (h2 - h1). None if missing."""
+    pts = sorted((r for r in rows if r["scheme"] == scheme and r["dt"] is not None and r["usable"]), key=lambda r: r["dt"])
+    if len(pts) < 2:
+        return None
+    a, b = pts[0], pts[1]
+    return dict(eta=a["eta"] + (a["eta"] - b["eta"]) * a["dt"] / (b["dt"] - a["dt"]), dts=(a["dt"], b["dt"]),
+                correction=abs(a["eta"] - b["eta"]) * a["dt"] / (b["dt"] - a["dt"]), rows=(a, b))
+
+
+def analyse(rows, window, g0):
+    """Errors against the reference and the observed orders (in place on ``rows``)."""
     for r in rows:
-        r["is_reference"] = r is ref
+        r["usable"] = r["complete"] and not r["unstable"]
+    ref = richardson(rows, "implicit")
+    if ref is None:
+        raise RuntimeError("the reference pair (two smallest implicit steps) is missing, unstable or incomplete")
+    eta_ref = ref["eta"]
+    smallest = ref["rows"][0]
+    cross = richardson(rows, "euler")
+    # Uncertainty of the reference: an independent extrapolation (the explicit
+    # scheme's) if there is one, else the size of the correction itself.
+    floor = abs(cross["eta"] - eta_ref) if cross is not None else ref["correction"]
+    ref_ids = {id(x) for x in ref["rows"]}
+    for r in rows:
+        r["is_reference"] = id(r) in ref_ids
         r["error"] = abs(r["eta"] - eta_ref) if math.isfinite(r["eta"]) else float("nan")
         r["rel_error"] = r["error"] / abs(eta_ref)
-        r["above_floor"] = (not r["is_reference"]) and r["error"] > 3.0 * floor
-        r["usable"] = r["complete"] and not r["unstable"]
+        r["error_vs_smallest_dt"] = abs(r["eta"] - smallest["eta"]) if math.isfinite(r["eta"]) else float("nan")
+        r["above_floor"] = r["error"] > 3.0 * floor
     orders = {}
     for scheme, key in (("implicit", "dt"), ("euler", "dt"), ("adaptive", "rtol")):
-        pts = [r for r in rows if r["scheme"] == scheme and r[key] is not None and r["usable"] and r["above_floor"]]
-        orders[scheme] = dict(order=fit_order([r[key] for r in pts], [r["error"] for r in pts]), n_points=len(pts), against=key)
-        # Error against wall time too (how fast the error falls per second spent).
-        orders[scheme]["slope_error_vs_wall"] = fit_order([r["wall_s"] for r in pts], [r["error"] for r in pts])
-    return rows, dict(eta_ref=eta_ref, ref_dt=ref["dt"], ref_floor=floor, window=window, start_strain=g0, orders=orders)
+        # The reference pair is left out: its errors follow from the extrapolation (slope 1 by construction).
+        pts = [r for r in rows if r["scheme"] == scheme and r[key] is not None and r["usable"] and r["above_floor"] and not r["is_reference"]]
+        orders[scheme] = dict(order=fit_order([r[key] for r in pts], [r["error"] for r in pts]), n_points=len(pts), against=key,
+                              slope_error_vs_wall=fit_order([r["wall_s"] for r in pts], [r["error"] for r in pts]))
+    return dict(eta_ref=eta_ref, ref_dts=ref["dts"], ref_correction=ref["correction"], eta_smallest_dt=smallest["eta"],
+                eta_ref_euler=None if cross is None else cross["eta"], euler_dts=None if cross is None else cross["dts"],
+                ref_floor=floor, window=window, start_strain=g0, orders=orders)
 
 
 def statistical(base, start, total, discard, windows_wanted, chunk=0.01):
@@ -289,7 +311,7 @@ def plot(det_rows, det_info, stat_rows, stat_info, path):
         floor = det_info["ref_floor"]
         ax = axes[0]
         for scheme in ("implicit", "euler"):
-            pts = [r for r in det_rows if r["scheme"] == scheme and r["dt"] is not None and not r["is_reference"]]
+            pts = [r for r in det_rows if r["scheme"] == scheme and r["dt"] is not None]
             good = [r for r in pts if r["usable"]]
             bad = [r for r in pts if r["unstable"]]
             o = det_info["orders"][scheme]["order"]
@@ -304,7 +326,7 @@ def plot(det_rows, det_info, stat_rows, stat_info, path):
         ax = axes[1]
         for scheme in ("implicit", "euler", "adaptive"):
             key = "rtol" if scheme == "adaptive" else "dt"
-            pts = sorted((r for r in det_rows if r["scheme"] == scheme and r[key] is not None and r["usable"] and not r["is_reference"]), key=lambda r: r["wall_s"])
+            pts = sorted((r for r in det_rows if r["scheme"] == scheme and r[key] is not None and r["usable"]), key=lambda r: r["wall_s"])
             ax.loglog([r["wall_s"] for r in pts], [max(r["error"], 1e-16) for r in pts], "o-", color=colours[scheme], label=scheme + (" (rtol)" if scheme == "adaptive" else " (fixed dt)"))
             auto = [r for r in det_rows if r["scheme"] == scheme and scheme != "adaptive" and r["dt"] is None and r["usable"]]
             for r in auto:
@@ -349,71 +371,39 @@ def fmt(v, spec=".3g"):
     return str(v)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--sections", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
-    ap.add_argument("--full", action="store_true", help="bigger: N = 60, window 0.1, longer ladders, strain 40")
-    ap.add_argument("--n", type=int, default=None)
-    ap.add_argument("--phi", type=float, default=0.45)
-    ap.add_argument("--window", type=float, default=None)
-    ap.add_argument("--preshear", type=float, default=0.2)
-    ap.add_argument("--stat-strain", type=float, default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--piece", type=float, default=0.01, help="strain per jitted call inside a window")
-    ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 240, full 1800)")
-    args = ap.parse_args()
-    full = args.full
-    n = args.n or (60 if full else 40)
-    window = args.window or (0.1 if full else 0.05)
-    stat_strain = args.stat_strain or (40.0 if full else 8.0)
-    implicit_dts = [2e-3 * 2.0**-k for k in range(10 if full else 8)]
-    euler_dts = [1e-4, 4e-5, 2e-5, 1e-5] + ([5e-6, 2.5e-6] if full else [])
-    rtols = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6] + ([1e-7] if full else [])
-    args.budget = args.budget or (1800.0 if full else 240.0)
-
-    base = Scene(phi=args.phi, n_particles=n, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=args.seed)
-    print(base.describe(), flush=True)
-    t_all = time.perf_counter()
-    start, pre = presheared_state(base, args.preshear)
-    det_rows, det_info, stat_rows, stat_info = [], {}, [], {}
-    timings = {}
-    if "a" in args.sections or "b" in args.sections:
-        t0 = time.perf_counter()
-        det_rows, det_info = deterministic(base, start, window, implicit_dts, euler_dts,
-                                           rtols if "b" in args.sections else [], args.piece, args.budget,
-                                           fixed_step="a" in args.sections)
-        timings["deterministic_s"] = time.perf_counter() - t0
-    if "c" in args.sections:
-        t0 = time.perf_counter()
-        wanted = [0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
-        stat_rows, stat_info, series = statistical(base, start, stat_strain, 1.0, wanted + [stat_strain - 1.0])
-        stat_info["n"] = n
-        timings["statistical_s"] = time.perf_counter() - t0
-
-    lines = [f"Scene: phi = {args.phi}, N = {n}, constant mu = 1, Gamma = 1, rate control; start: pre-sheared "
-             f"to strain {args.preshear} ({pre['n_contacts']} contacts). Timings: best of up to 3 calls, compile excluded; "
-             f"2 shared cores (load average at the end {os.getloadavg()[0]:.1f}): noisy."]
+def report(raw, total_s):
+    """Analyse the raw runs, write results/error_vs_runtime.{json,md,png}, print the tables."""
+    det_rows, stat_rows, stat_info, pre = raw["deterministic"], raw["statistical"], raw["statistical_info"], raw["preshear"]
+    sc = raw["scene"]
+    det_info = analyse(det_rows, raw["window"], raw["start_strain"]) if det_rows else {}
+    lines = [f"Scene: phi = {sc['phi']}, N = {sc['n_particles']}, constant mu = 1, Gamma = 1, rate control; start: pre-sheared "
+             f"to strain {pre['preshear']} ({pre['n_contacts']} contacts). Timings: best of up to 3 calls, compile excluded; "
+             f"2 shared cores (load average {raw['load_average'][0]:.1f} at the end): noisy."]
     if det_rows:
-        o = det_info["orders"]
-        lines += ["", f"## Deterministic error, window {window} strain from strain {det_info['start_strain']:.3g}", "",
-                  f"Reference: implicit, dt = {det_info['ref_dt']:.4g}: eta_ref = {det_info['eta_ref']:.10g}; "
-                  f"its Richardson error estimate (floor) = {det_info['ref_floor']:.2e}. "
-                  "Errors below 3 x floor are marked '(floor)' and not fitted.", "",
+        o, d = det_info["orders"], det_info
+        cross = ("no explicit pair to cross-check" if d["eta_ref_euler"] is None else
+                 f"the same extrapolation of the explicit pair dt = {d['euler_dts'][0]:.3g}, {d['euler_dts'][1]:.3g} gives "
+                 f"{d['eta_ref_euler']:.10g}")
+        lines += ["", f"## Deterministic error, window {raw['window']} strain from strain {d['start_strain']:.3g}", "",
+                  f"Reference eta_ref = {d['eta_ref']:.10g}: first-order Richardson extrapolation of the implicit pair "
+                  f"dt = {d['ref_dts'][0]:.4g}, {d['ref_dts'][1]:.4g} (the smallest-dt run alone, {d['eta_smallest_dt']:.10g}, "
+                  f"is off by {d['ref_correction']:.2e}, more than the explicit runs' errors); {cross}. Floor (uncertainty "
+                  f"of the reference) = {d['ref_floor']:.2e}; errors below 3 x floor are marked '(floor)' and not fitted; "
+                  "the reference pair is not fitted either (slope 1 by construction).", "",
                   "| scheme | dt or rtol | steps | rejected | wall (s) | compile (s) | eta_window | abs error | rel error | min gap/hr | max CG it | stable, complete |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in det_rows:
             v = r["rtol"] if r["scheme"] == "adaptive" else r["dt"]
-            if r["is_reference"]:
-                err = "reference"
-            elif not r["complete"]:
+            if not r["complete"]:
                 err = "-"
             else:
                 err = fmt(r["error"], ".2e") + ("" if r["above_floor"] or r["unstable"] else " (floor)")
+                err += " (ref pair)" if r["is_reference"] else ""
             stable = ("UNSTABLE" if r["unstable"] else "yes") + ("" if r["complete"] else f", over budget at strain {r['reached']:.4g}")
             lines.append(f"| {r['scheme']} | {fmt(v, '.4g')} | {r['steps']} | {r['rejected']} | {r['wall_s']:.3g} | {r['compile_s']:.3g} | "
                          f"{fmt(r['eta'], '.8g')} | {err} | {fmt(r['rel_error'], '.1e')} | {r['min_gap_over_hr']:.3f} | {r['cg_iterations_max']} | "
                          f"{stable} |")
-        lines += ["", "Observed convergence orders (log-log slopes over the stable points above the floor):", "",
+        lines += ["", "Observed convergence orders (log-log slopes over the usable points above the floor):", "",
                   "| scheme | order | against | points | slope of error vs wall time |", "|---|---|---|---|---|"]
         for k, v in o.items():
             lines.append(f"| {k} | {v['order']:.2f} | {v['against']} | {v['n_points']} | {v['slope_error_vs_wall']:.2f} |")
@@ -429,17 +419,65 @@ def main():
         for r in stat_rows:
             lines.append(f"| {r['window']:.3g} | {r['wall_s']:.3g} | {r['block_stderr']:.3g} | {fmt(r['block_converged'])} | "
                          f"{fmt(r['window_spread'])} | {r['n_windows']} |")
-    lines += ["", f"Total {time.perf_counter() - t_all:.0f} s; peak RSS {peak_rss_mb():.0f} MiB."]
-    table = "\n".join(lines)
+    lines += ["", f"Total {total_s:.0f} s of benchmark; peak RSS {peak_rss_mb():.0f} MiB."]
     os.makedirs(RESULTS, exist_ok=True)
     png = os.path.join(RESULTS, "error_vs_runtime.png")
     plot(det_rows, det_info, stat_rows, stat_info, png)
-    payload = dict(scene=base.to_dict(), preshear=pre, deterministic=det_rows, deterministic_info=det_info,
-                   statistical=stat_rows, statistical_info=stat_info, timings=timings, load_average=os.getloadavg(),
-                   plot=os.path.relpath(png, RESULTS))
+    payload = dict(raw, deterministic_info=det_info, total_s=total_s, plot=os.path.relpath(png, RESULTS))
+    write("error_vs_runtime", payload, "\n".join(lines) + "\n\n![error vs runtime](error_vs_runtime.png)")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sections", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
+    ap.add_argument("--full", action="store_true", help="bigger: N = 60, window 0.1, longer ladders, strain 40")
+    ap.add_argument("--n", type=int, default=None)
+    ap.add_argument("--phi", type=float, default=0.45)
+    ap.add_argument("--window", type=float, default=None)
+    ap.add_argument("--preshear", type=float, default=0.2)
+    ap.add_argument("--stat-strain", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--piece", type=float, default=0.01, help="strain per jitted call inside a window")
+    ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 240, full 1800)")
+    ap.add_argument("--from-json", default=None, help="redo the analysis, tables and plot from a previous results json")
+    args = ap.parse_args()
+    if args.from_json:
+        import json
+
+        with open(args.from_json) as f:
+            raw = json.load(f)
+        report(raw, raw.get("total_s", float("nan")))
+        return
+    full = args.full
+    n = args.n or (60 if full else 40)
+    window = args.window or (0.1 if full else 0.05)
+    stat_strain = args.stat_strain or (40.0 if full else 8.0)
+    implicit_dts = [2e-3 * 2.0**-k for k in range(10 if full else 8)]
+    euler_dts = [1e-4, 4e-5, 2e-5, 1e-5] + ([5e-6, 2.5e-6] if full else [])
+    rtols = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6] + ([1e-7] if full else [])
+    budget = args.budget or (1800.0 if full else 240.0)
+
+    base = Scene(phi=args.phi, n_particles=n, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=args.seed)
+    print(base.describe(), flush=True)
+    t_all = time.perf_counter()
+    start, pre = presheared_state(base, args.preshear)
+    raw = dict(scene=base.to_dict(), preshear=pre, window=window, start_strain=float(start.strain), deterministic=[],
+               statistical=[], statistical_info={}, timings={})
+    if "a" in args.sections or "b" in args.sections:
+        t0 = time.perf_counter()
+        raw["deterministic"] = deterministic(base, start, window, implicit_dts, euler_dts,
+                                             rtols if "b" in args.sections else [], args.piece, budget,
+                                             fixed_step="a" in args.sections)
+        raw["timings"]["deterministic_s"] = time.perf_counter() - t0
     if "c" in args.sections:
-        payload["statistical_series_eta"] = [float(v) for v in series]
-    write("error_vs_runtime", payload, table + "\n\n![error vs runtime](error_vs_runtime.png)")
+        t0 = time.perf_counter()
+        wanted = [0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
+        rows, info, series = statistical(base, start, stat_strain, 1.0, wanted + [stat_strain - 1.0])
+        info["n"] = n
+        raw.update(statistical=rows, statistical_info=info, statistical_series_eta=[float(v) for v in series])
+        raw["timings"]["statistical_s"] = time.perf_counter() - t0
+    raw["load_average"] = os.getloadavg()
+    report(raw, time.perf_counter() - t_all)
 
 
 if __name__ == "__main__":

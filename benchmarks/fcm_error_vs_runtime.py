@@ -216,7 +216,7 @@ def markdown(meta, rows1, rows2):
               "ambient flow for the shear case; particle stress (1/V) sum S).", "",
               "| tol | n | P | forces: its / trips | forces solve (s) | forces err U | shear: its / trips | "
               "shear solve (s) | shear err U | shear err stress | warm step its | warm solve (s) | "
-              "FFT round trip (ms) | spread (ms) | interpolate (ms) |",
+              "Stokes FFT solve (ms) | spread (ms) | interpolate (ms) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows2:
         lines.append(

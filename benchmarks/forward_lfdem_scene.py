@@ -29,7 +29,7 @@ def main():
     ap.add_argument("--strain", type=float, default=2.0)
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--phi", type=float, default=0.45)
-    ap.add_argument("--integrator", default="euler")
+    ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     args = ap.parse_args()
     scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
     x, _ = random_packing(scene)

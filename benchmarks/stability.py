@@ -112,7 +112,7 @@ class Sims:
         return sim, own
 
 
-def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget):
+def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt=None):
     rec = dict(name=name, category=category, status="", problems=[])
     t_case = time.perf_counter()
     try:
@@ -173,6 +173,8 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget):
         # Forward-mode derivative of the window-averaged eta with respect to Lc.
         if finite:
             end = reached + jvp_window
+            if jvp_dt is not None:  # a fixed step: the step sequence no longer depends on Lc
+                sim, p = sims.get(scene.replace(dt=jvp_dt))
             st, _, cs_w = advance_to(sim, st, p, end)  # also settles the neighbour capacity
 
             def eta_of_lc(lc):
@@ -232,6 +234,9 @@ def main():
     ap.add_argument("--jvp-window", type=float, default=None)
     ap.add_argument("--budget", type=float, default=None, help="wall seconds per case run (default 300, full 3000)")
     ap.add_argument("--only", nargs="+", default=None, help="run only the cases whose name contains one of these")
+    ap.add_argument("--jvp-dt", type=float, default=None,
+                    help="fixed step (strain) for the derivative window (default: the automatic step)")
+    ap.add_argument("--name", default="stability", help="results file name (results/<name>.json/.md)")
     args = ap.parse_args()
     n = args.n or (100 if args.full else 40)
     strain = args.strain or (1.0 if args.full else 0.3)
@@ -242,10 +247,11 @@ def main():
         todo = [c for c in todo if any(s in c[0] for s in args.only)]
     sims = Sims()
     t0 = time.perf_counter()
-    recs = [run_case(sims, name, cat, kw, strain, args.chunk, jvp_window, budget) for name, cat, kw in todo]
+    recs = [run_case(sims, name, cat, kw, strain, args.chunk, jvp_window, budget, args.jvp_dt) for name, cat, kw in todo]
     total = time.perf_counter() - t0
     head = (f"N = {n}, strain {strain} from a fresh random packing (chunks of {args.chunk}), implicit integrator with "
-            f"its automatic step; derivative window {jvp_window} strain. Wall times on 2 shared cores (load average "
+            f"its automatic step; derivative window {jvp_window} strain "
+            f"({'automatic step' if args.jvp_dt is None else f'fixed dt = {args.jvp_dt:g}'}). Wall times on 2 shared cores (load average "
             f"{os.getloadavg()[0]:.1f} at the end): noisy. 'first chunk' includes compilation when the case opened a new "
             "compiled group. Pass: finite, min gap >= 0.2 hr, CG converged, finite derivative.")
     lines = [head, "", "| case | kind | status | strain | steps | min gap/hr | max CG it | CG conv | finite | wall (s) | first chunk (s) "
@@ -261,7 +267,7 @@ def main():
     n_inc = sum(r["status"] == "INCOMPLETE" for r in recs)
     lines += ["", f"{len(recs)} cases: {len(recs) - n_fail - n_inc} ok, {n_fail} FAIL, {n_inc} INCOMPLETE; "
               f"total {total:.0f} s, peak RSS {peak_rss_mb():.0f} MiB."]
-    write("stability", dict(n=n, strain=strain, chunk=args.chunk, jvp_window=jvp_window, budget_s=budget, cases=recs,
+    write(args.name, dict(n=n, strain=strain, chunk=args.chunk, jvp_window=jvp_window, jvp_dt=args.jvp_dt, budget_s=budget, cases=recs,
                             total_s=total, load_average=os.getloadavg()), "\n".join(lines))
 
 

@@ -5,6 +5,13 @@ correct parallel-plate rim values (Mooney-Rabinowitsch, eq. 4.2), flag
 settling (Shields number, eq. 4.1), fit Sigma_c and the friction law mu(Fn)
 through the viscosity closure (eqs. 3.1-3.5) with Laplace uncertainties, and
 extract alpha0(Sigma), phi_m(Sigma), mu_eff(Fn) per stress (figures 12, 13, 17).
+
+Simulation path (:mod:`inverse.simfit`): ensembles of pre-sheared states,
+forward-mode derivatives of short windows (checked against finite differences
+with common random numbers), the closure's own constants (the 1.69, Table 3)
+calibrated against simulation points, and Lc, delta_c/hr fitted to targets.
+Its names are imported lazily (``inverse.simfit`` pulls in the simulator and
+jax-md, which the closure path does not need).
 """
 from .fit import (
     CLOSURE_FIELDS as CLOSURE_FIELDS,
@@ -33,6 +40,33 @@ from .rheometry import (
     shields_number as shields_number,
 )
 
+_SIMFIT = (
+    "ClosureCalibration",
+    "ContactFit",
+    "Ensemble",
+    "GradientCheck",
+    "SimulationFailure",
+    "Surrogate",
+    "WindowResponse",
+    "calibrate_closure",
+    "finite_difference_check",
+    "fit_contact_parameters",
+    "flow_curve_surrogate",
+    "params_at",
+    "presheared_ensemble",
+    "scene_params",
+    "window_response",
+)
+
+
+def __getattr__(name):
+    if name in _SIMFIT:
+        from . import simfit
+
+        return getattr(simfit, name)
+    raise AttributeError(f"module 'inverse' has no attribute {name!r}")
+
+
 __all__ = [
     "CLOSURE_FIELDS",
     "IDENTIFIABILITY_NOTE",
@@ -54,4 +88,5 @@ __all__ = [
     "shields_number",
     "simulate_flow_curves",
     "write_flow_curves",
+    *_SIMFIT,
 ]

@@ -64,7 +64,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -76,7 +76,7 @@ from jaxsusp import neighbours as _nb
 from jaxsusp.scene import Scene
 from jaxsusp.simulate import OBSERVABLES, Params, Simulation, make_simulation
 
-from .fit import CLOSURE_FIELDS, _laplace
+from .fit import CLOSURE_FIELDS, _laplace, _require_x64
 
 __all__ = [
     "WRT_NAMES",
@@ -92,6 +92,8 @@ __all__ = [
     "flow_curve_surrogate",
     "params_at",
     "presheared_ensemble",
+    "scene_params",
+    "SimulationFailure",
     "window_response",
 ]
 
@@ -104,6 +106,8 @@ FIT_WRT = ("log_lc", "log_delta_c")
 _INTEGRATORS = ("implicit", "euler")
 # ln-misfit of a closure point that jams at trial constants (finite: LM rejects the step).
 _JAMMED_LOG_MISFIT = 50.0
+# Closure constants are fitted within exp(+-_CLOSURE_BOUND) of their start values.
+_CLOSURE_BOUND = 12.0
 
 
 class SimulationFailure(RuntimeError):
@@ -205,7 +209,7 @@ def params_at(base: Params, wrt: Sequence[str], theta) -> Params:
 
 
 def _tangent(params: Params, name: str) -> Params:
-    """Tangent of exp(theta) p_ref along theta_name at theta = 0 of ``params``: dp = p."""
+    """d params / d theta_name for params = p_ref exp(theta): the field itself, zeros elsewhere."""
     zero = jax.tree_util.tree_map(jnp.zeros_like, params)
     return dataclasses.replace(zero, **{_FIELD[name]: getattr(params, _FIELD[name])})
 
@@ -272,6 +276,17 @@ def _reallocate(sim: Simulation, state):
     cap = _capacity(state)
     new = _normalise(sim.reallocate(state))
     return _pad_pairs(new, max(cap, _capacity(new)), len(sim.radii))
+
+
+def _transplant(sim: Simulation, state):
+    """A state of another Simulation of the same scene (other step control) as a state of
+    ``sim``: its own neighbour list (allocated at the state's tilt), springs remapped
+    by pair key."""
+    try:
+        new = sim.reallocate(state, growth=1.0)
+    except TypeError:  # a simulator whose reallocate takes no growth factor
+        new = sim.reallocate(state)
+    return _normalise(new)
 
 
 def _capacity(state) -> int:
@@ -384,6 +399,7 @@ def presheared_ensemble(
     *,
     params: Params | None = None,
     chunk_strain: float = 0.05,
+    preshear_step: str = "fixed",
     cg_tol: float = 1e-9,
     simulation: Simulation | None = None,
 ) -> Ensemble:
@@ -399,6 +415,13 @@ def presheared_ensemble(
       seed0: seed of the first member's packing (:func:`jaxsusp.packing.random_packing`).
       params: reference Params (default: the scene's).
       chunk_strain: strain per jitted call of the pre-shear (its eta is recorded per chunk).
+      preshear_step: "fixed" (the scene's dt: one compilation for pre-shear and
+        windows) or "auto" (the simulator's automatic step, bounded by the gaps
+        and the contact compression, on a second Simulation with dt = None; the
+        states are then moved to the fixed-step Simulation by a neighbour
+        reallocation). "auto" costs one more compilation but is safer where a
+        fixed step can overrun the contact wall over a long pre-shear (low Gamma,
+        stiff contacts) and takes fewer steps.
       cg_tol: velocity-solve tolerance of the Simulation (shared between
         scenes that differ only in drive, delta_c/hr and seed).
       simulation: a prebuilt Simulation of a compatible scene (same phi, N,
@@ -406,6 +429,7 @@ def presheared_ensemble(
     Returns:
       Ensemble.
     """
+    _require_x64("inverse.simfit.presheared_ensemble")
     _check_scene(scene)
     if isinstance(n_members, bool) or not isinstance(n_members, (int, np.integer)) or n_members < 2:
         raise ValueError(f"n_members = {n_members!r} must be an integer >= 2 (the ensemble error needs two)")
@@ -428,13 +452,17 @@ def presheared_ensemble(
     elif not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsusp.simulate.Params, got {type(params).__name__}")
     params = _strong(params)
+    if preshear_step not in ("fixed", "auto"):
+        raise ValueError(f"preshear_step = {preshear_step!r}: expected 'fixed' or 'auto'")
+    pre_sim = sim if preshear_step == "fixed" else _simulation_for(
+        _simulation_key(scene, cg_tol)[0].replace(dt=None), cg_tol)
     n = len(sim.radii)
     t0 = time.perf_counter()
     n_chunks = int(math.ceil(preshear_strain / chunk_strain - 1e-9)) if preshear_strain > 0 else 0
     starts = []
     for m in range(n_members):
         x, _ = random_packing(scene, seed=int(seed0) + m)
-        st = _normalise(sim.init(np.mod(x / sim.box_length, 1.0)))
+        st = _normalise(pre_sim.init(np.mod(x / sim.box_length, 1.0)))
         if scene.control == "stress":
             # First-step rate estimate (the shared Simulation's default is for stress 1): Einstein.
             st = dataclasses.replace(st, rate=jnp.asarray(float(params.stress) / (1 + 2.5 * scene.phi), float))
@@ -446,8 +474,10 @@ def presheared_ensemble(
         eta = []
         for c in range(n_chunks):
             end = min((c + 1) * chunk_strain, preshear_strain)
-            st, cs = _advance(sim, st, params, end, f"pre-shear of member seed {seed}")
+            st, cs = _advance(pre_sim, st, params, end, f"pre-shear of member seed {seed}")
             eta.append(float(cs.mean["eta"]))
+        if pre_sim is not sim:
+            st = _transplant(sim, st)
         states.append(st)
         etas.append(eta)
     return Ensemble(scene, sim, params, _uniform(states, n), tuple(range(seed0, seed0 + n_members)),
@@ -504,13 +534,14 @@ def _stderr(x: np.ndarray) -> np.ndarray:
     return np.std(x, axis=0, ddof=1) / math.sqrt(x.shape[0])
 
 
-def _member_window(sim, state, params, relax, window, wrt, observables, what):
-    """One member: (values (O,), jacobian (O, K), end state, averaged strain, steps, converged, min gap)."""
+def _member_window(sim, state, params, ref, relax, window, wrt, observables, what):
+    """One member: (values (O,), jacobian (O, K), end state, averaged strain, info dict with
+    steps, converged, min_gap). A neighbour overflow reallocates the start state and redoes it."""
     start = float(state.strain)
     mid, end = start + relax, start + relax + window
     for _ in range(8):
         try:
-            return _member_window_once(sim, state, params, mid, end, relax > 0, wrt, observables, what)
+            return _member_window_once(sim, state, params, ref, mid, end, relax > 0, wrt, observables, what)
         except _Overflow:
             state = _reallocate(sim, state)
     raise SimulationFailure(f"{what}: neighbour buffer keeps overflowing")
@@ -520,7 +551,23 @@ class _Overflow(Exception):
     pass
 
 
-def _member_window_once(sim, state, params, mid, end, relax, wrt, observables, what):
+def _start(state, params, ref, stress_control: bool):
+    """Window start state at ``params`` for a state sheared at ``ref``.
+
+    Under stress control the first step's length is fixed_dt x (new rate)/(carried
+    rate): the carried rate is rescaled by Sigma/Sigma_ref (the rate at unchanged
+    viscosity), so that it transforms like the dynamics under the similarity
+    (Sigma, Lc) -> (k Sigma, k Lc), which leaves eta_S exactly unchanged (eq. 3.3).
+    Returns (state, d rate/d params as a function of the parameter tangent)."""
+    if not stress_control:
+        return state, lambda dp: 0.0
+    rate = state.rate * params.stress / ref.stress
+    return dataclasses.replace(state, rate=rate), lambda dp: rate * dp.stress / params.stress
+
+
+def _member_window_once(sim, state, params, ref, mid, end, relax, wrt, observables, what):
+    state, rate_tangent = _start(state, params, ref, sim.scene.control == "stress")
+
     def check(cs, a, b):
         if bool(cs.overflow):
             raise _Overflow
@@ -552,6 +599,7 @@ def _member_window_once(sim, state, params, mid, end, relax, wrt, observables, w
     for k, name in enumerate(wrt):
         dp = _tangent(params, name)
         st, dst = state, _zero_tangent(state)
+        dst = dataclasses.replace(dst, rate=jnp.asarray(rate_tangent(dp), state.rate.dtype))
         if relax:
             st, cs, dst, _ = fn(st, params, dst, dp, jnp.asarray(mid, float))
             check(cs, float(state.strain), mid)
@@ -631,7 +679,7 @@ def window_response(
     t0 = time.perf_counter()
     vals, jacs, ends, strains, steps, conv, gap = [], [], [], [], [], True, math.inf
     for m, state in enumerate(ensemble.states):
-        v, j, st, w, info = _member_window(sim, state, params, relax, window, wrt, observables,
+        v, j, st, w, info = _member_window(sim, state, params, ensemble.params, relax, window, wrt, observables,
                                            f"member seed {ensemble.seeds[m]}")
         vals.append(v)
         jacs.append(j)
@@ -845,8 +893,10 @@ class ClosureCalibration:
       chi2, dof: sum of squared weighted residuals, points - F.
       residuals: (P,) weighted residuals in ln(observable).
       model: (P,) model values at the optimum.
-      identifiability: rank analysis of J^T W J (see inverse.fit).
-      converged: Levenberg-Marquardt converged.
+      identifiability: rank analysis of J^T W J (see inverse.fit), plus
+        ``at_bound``: fields that ran to exp(+-12) of their start (the points
+        do not constrain them; their error is reported as inf).
+      converged: Levenberg-Marquardt converged inside the bounds.
     """
 
     closure: ClosureParams
@@ -870,6 +920,8 @@ class ClosureCalibration:
         lines.append(f"  chi2 = {self.chi2:.4g}, dof = {self.dof}")
         if self.identifiability.get("singular"):
             lines.append(f"  NOT IDENTIFIED: {', '.join(self.identifiability['unidentified'])}")
+        if self.identifiability.get("at_bound"):
+            lines.append(f"  RAN TO THE BOUND (not constrained): {', '.join(self.identifiability['at_bound'])}")
         return "\n".join(lines)
 
 
@@ -960,7 +1012,11 @@ def calibrate_closure(
         return (log_y - log_model) * inv_s
 
     res_and_jac = jax.jit(lambda t: (residuals(t), jax.jacfwd(residuals)(t)))
+    model_fn = jax.jit(lambda t: _closure_model(t, base, free, *data, observable))
     theta = np.log([float(getattr(base, f)) for f in free])
+    # Box in ln(field): a field that runs off to 0 or inf (the points cannot see
+    # it, e.g. stress_scale pushed onto the mu_eff plateau) stops at the bound.
+    lo, hi = theta - _CLOSURE_BOUND, theta + _CLOSURE_BOUND
     r, jac = (np.asarray(a) for a in res_and_jac(jnp.asarray(theta)))
     chi2, lam, converged = float(r @ r), 1e-3, False
     for _ in range(max_iter):
@@ -968,7 +1024,7 @@ def calibrate_closure(
         d = np.diag(a) + 1e-12 * max(np.diag(a).max(), 1e-300) + 1e-300
         # jac = d r/d theta (r = data - model): the Gauss-Newton step is -(J^T J)^-1 J^T r.
         step = -np.linalg.solve(a + lam * np.diag(d), jac.T @ r)
-        trial = theta + step
+        trial = np.clip(theta + step, lo, hi)
         r_t, jac_t = (np.asarray(v) for v in res_and_jac(jnp.asarray(trial)))
         chi2_t = float(r_t @ r_t)
         if np.isfinite(chi2_t) and chi2_t <= chi2:
@@ -985,13 +1041,16 @@ def calibrate_closure(
     lap = _laplace(jac.T @ jac, free)
     cov = lap["covariance"]
     err_theta = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    for name in lap["unidentified"]:
+    at_bound = [f for k, f in enumerate(free) if min(theta[k] - lo[k], hi[k] - theta[k]) < 1e-6]
+    for name in set(lap["unidentified"]) | set(at_bound):
         err_theta[free.index(name)] = math.inf
+    lap["at_bound"] = at_bound
+    converged = converged and not at_bound
     values = np.exp(theta)
     dof = n_pts - len(free)
     scale = math.sqrt(max(1.0, chi2 / dof)) if dof > 0 else 1.0
     fitted = dataclasses.replace(base, **{f: float(v) for f, v in zip(free, values)})
-    model = np.asarray(_closure_model(jnp.asarray(theta), base, free, *data, observable))
+    model = np.asarray(model_fn(jnp.asarray(theta)))
     lap = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in lap.items() if k != "covariance"}
     return ClosureCalibration(fitted, free, values, values * err_theta, values * err_theta * scale, cov,
                               observable, chi2, dof, r, model, lap, converged)
@@ -1020,7 +1079,10 @@ class ContactFit:
       gradient_check: GradientCheck per point at the optimum (or None).
       budget_member_strain: strain integrated over all evaluations (a tangent
         pass counted as one primal: M x (relax + window) x (1 + K) per point),
-        plus the re-shear; wall_s: wall time (s).
+        plus the re-shear and the gradient check; wall_s: wall time (s).
+      observable: the fitted observable.
+      ensembles: the P ensembles as last evaluated (re-sheared ones with
+        ``reshear_strain > 0``; the inputs otherwise).
     """
 
     wrt: tuple
@@ -1050,6 +1112,7 @@ class ContactFit:
     budget_member_strain: float
     wall_s: float
     observable: str
+    ensembles: tuple
 
     def sigma_c(self, sigma_c_ref: float) -> tuple[float, float]:
         """Sigma_c = lc_ratio x sigma_c_ref (eq. 3.5: Lc = 6 pi a1^2 Sigma_c), with its error.
@@ -1274,4 +1337,5 @@ def fit_contact_parameters(
         sensitivity=sens, sensitivity_err=sens_err, identifiability=ident,
         chi2=ev["chi2"], dof=n_pts - len(wrt), model=ev["y"], model_err=ev["se"], target=target,
         target_err=target_err, n_iter=n_iter, converged=converged, history=history, gradient_check=checks,
-        budget_member_strain=budget, wall_s=time.perf_counter() - t_start, observable=observable)
+        budget_member_strain=budget, wall_s=time.perf_counter() - t_start, observable=observable,
+        ensembles=tuple(current))

@@ -38,6 +38,7 @@ _LAZY = {
     "validate_configuration": ("packing", "validate_configuration"),
     "lubrication": ("lubrication", None),
     "fcm": ("fcm", None),
+    "farfield": ("farfield", None),
     "runfile": ("runfile", None),
 }
 

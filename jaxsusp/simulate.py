@@ -184,10 +184,12 @@ class Simulation:
 
 def make_simulation(
     scene,
-    cg_tol: float = 1e-9,
+    cg_tol: float = 1e-6,
     cg_maxiter: int = 400,
     dt_safety: float = 0.3,
     max_strain_step: float = 2e-3,
+    gap_fraction: float = 0.5,
+    compression_fraction: float | None = None,
     max_steps: int = 2_000_000,
 ):
     """Build the pure functions of a scene.
@@ -196,9 +198,17 @@ def make_simulation(
       scene: jaxsusp.Scene (static configuration).
       cg_tol, cg_maxiter: velocity-solve tolerance and cap.
       dt_safety: fraction of the explicit stability bound used by the
-        automatic step (euler without a fixed dt); for the implicit step, the
-        largest compression of a contact per step in units of max(delta, delta_c).
+        automatic step (euler without a fixed dt).
+      compression_fraction: implicit step: largest compression of a contact per
+        step, in units of max(delta, delta_c); None (default) = no such bound.
+        The linearised springs are stable at any step and the room-to-the-wall
+        bound keeps gaps above 0.2 hr; measured on phi = 0.45, Gamma = 1 the
+        automatic step (~2e-3 strain) gives eta within 0.5 % of a dt = 1e-5
+        reference over a 0.05-strain window, and the error is first order in
+        dt (benchmarks/error_vs_runtime.py).
       max_strain_step: largest strain increment of one step (automatic steps).
+      gap_fraction: largest fraction of its room to the wall (gap - 0.2 hr)
+        that a closing pair may use in one step (automatic steps).
       max_steps: cap on steps per advance() call (reported, never silent).
     """
     radii_np = np.asarray(scene.radii(), dtype=float)
@@ -219,6 +229,13 @@ def make_simulation(
     skin = 0.3
     nfns = _nb.neighbour_fns(L, r_cutoff, skin=skin)
     hydro = _hyd.near_field_model(radii, lubrication=lub, gap_cutoff=gap_cut_factor)
+    # ---- far field (issue 4): FCM + near-field correction, see jaxsusp/farfield.py ----
+    far_field = bool(scene.far_field)
+    if far_field:
+        from . import farfield as _farfield
+
+        ff = _farfield.far_field_model(radii_np, L, gmres_tol=cg_tol)
+    # ---- end far field ----
     fixed_dt = scene.dt
     implicit_contacts = scene.integrator == "implicit" and has_contact
     # First-step rate estimate under stress control: Einstein's viscosity.
@@ -292,7 +309,37 @@ def make_simulation(
             mom_n, mom_t, _ = _cf.contact_stress(geom, cf_)
             return (mom_n[0, 1] + mom_t[0, 1]) / volume
 
-        if stress_control:
+        # ---- far field (issue 4): (I + M R_corr) V = M b + V_shear, jaxsusp/farfield.py;
+        # R_corr = `apply` minus drag (lubrication + implicit springs), b = the forcing.
+        if far_field:
+            x_cart = _nb.to_cartesian(state.u, L, state.offset)
+
+            def ff_solve(b, g_, x0):
+                sol = ff.solve(x_cart, state.offset, apply, precond, b, g_, x0)
+                # FCM stresslets (Einstein part included) + the correction's pair part.
+                return sol.velocity, sol.stresslets + hydro.stresslets(nf, sol.velocity, g_) - g_ * ff.einstein, sol.info
+
+            if stress_control:
+                v1, s1, info1 = ff_solve(f_e, 1.0, None)
+                vc, sc, info2 = ff_solve(f_c, 0.0, None)
+                eta1 = 1.0 + jnp.sum(s1[:, 0, 1]) / volume
+                sig_c = jnp.sum(sc[:, 0, 1]) / volume
+                if has_contact:
+                    zero_cf = cf._replace(fn=jnp.zeros_like(cf.fn), ft=jnp.zeros_like(cf.ft))
+                    eta1 = eta1 + shear_moment(effective(zero_cf, v1, 1.0))
+                    sig_c = sig_c + shear_moment(effective(cf, vc, 0.0))
+                gammadot = (p.stress - sig_c) / eta1
+                v, s_ff = gammadot * v1 + vc, gammadot * s1 + sc
+                ff_infos = (info1, info2)
+            else:
+                gammadot = p.gammadot
+                v, s_ff, info1 = ff_solve(gammadot * f_e + f_c, gammadot, state.v_guess)
+                ff_infos = (info1,)
+            iters = sum(i.iterations for i in ff_infos)
+            resid = jnp.max(jnp.stack([i.residual for i in ff_infos]))
+            conv = jnp.all(jnp.stack([i.converged for i in ff_infos]))
+        # ---- end far field ----
+        elif stress_control:
             v1, info1 = solve(f_e, None)
             vc, info2 = solve(f_c, None)
             eta1 = 1.0 + jnp.sum(hydro.stresslets(nf, v1, 1.0)[:, 0, 1]) / volume
@@ -312,7 +359,7 @@ def make_simulation(
             v, info = solve(gammadot * f_e + f_c, state.v_guess)
             iters, resid, conv = info.iterations, info.residual, info.converged
 
-        s_h = hydro.stresslets(nf, v, gammadot)
+        s_h = s_ff if far_field else hydro.stresslets(nf, v, gammadot)
         sig_h = jnp.sum(s_h, 0) / volume
         g = jnp.where(gammadot != 0, gammadot, 1.0)
         obs = {}
@@ -351,15 +398,21 @@ def make_simulation(
         obs["reduced_shear_rate"] = 6 * jnp.pi * gammadot / p.lc
         obs["reduced_stress"] = obs["eta"] * obs["reduced_shear_rate"]
         # Force/torque balance F_h + F_c of the solved velocities, relative.
-        f_h = -hydro.apply(nf, v) + gammadot * hydro.shear_forcing(nf)
-        bal = jnp.sqrt(jnp.sum((f_h + f_c_eff) ** 2)) / jnp.maximum(jnp.sqrt(jnp.sum(f_c_eff**2) + jnp.sum(f_h**2)), 1e-300)
+        # Relative to the force scale of the problem (drag, shear forcing, contacts):
+        # F_h alone is ~0 without contacts.
+        rv, fe_v = hydro.apply(nf, v), gammadot * hydro.shear_forcing(nf)
+        scale = jnp.sqrt(jnp.sum(rv**2) + jnp.sum(fe_v**2) + jnp.sum(f_c_eff**2))
+        bal = jnp.sqrt(jnp.sum((fe_v - rv + f_c_eff) ** 2)) / jnp.maximum(scale, 1e-300)
         real = geom.i != geom.j
         min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap, n_contacts=n_c)
+        if far_field:  # ---- far field: the coupled residual is the balance (velocity form) ----
+            info["balance"] = resid
+            info["fft_round_trips"] = sum(i.fft_round_trips for i in ff_infos)
         return Evaluation(v, gammadot, cf_eff, geom, obs, info)
 
     def gap_bound(geom, v, gammadot, p):
-        """Time for the fastest closing pair to use a quarter of its room to the wall.
+        """Time for the fastest closing pair to use gap_fraction of its room to the wall.
 
         Every listed pair counts, not only those in range: an open pair must not
         jump across the asperity layer in one step."""
@@ -368,7 +421,7 @@ def make_simulation(
         closing = -jnp.sum(du * geom.n, -1)
         room = jnp.maximum(geom.gap - 0.2 * p.hr, 0.01 * p.hr)
         near = (geom.i != geom.j) & (closing > 0)
-        return jnp.min(jnp.where(near, 0.25 * room / jnp.where(near, closing, 1.0), jnp.inf))
+        return jnp.min(jnp.where(near, gap_fraction * room / jnp.where(near, closing, 1.0), jnp.inf))
 
     def time_step(ev, p):
         """Explicit stability bound (time units) of the contact springs and gaps."""
@@ -396,19 +449,19 @@ def make_simulation(
     def implicit_time_step(state, p):
         """Accuracy bound of the implicit step, from the previous step's velocities
         and shear rate: the flow moves by at most max_strain_step, the fastest
-        closing pair by a quarter of its room to the wall, and no contact
-        compresses by more than dt_safety max(delta, delta_c) (the linearisation
-        error of Fn is then a few per cent)."""
+        closing pair by gap_fraction of its room to the wall, and no contact
+        compresses by more than compression_fraction max(delta, delta_c) (the
+        linearised spring is stable at any step; this bounds its error)."""
         g = state.rate
         if fixed_dt is not None:
             return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(g), 1e-12)
         geom = geometry(state)
         dt = jnp.minimum(max_strain_step / jnp.maximum(jnp.abs(g), 1e-12), gap_bound(geom, state.v_guess, g, p))
-        if has_contact:
+        if has_contact and compression_fraction is not None:
             delta = p.hr - geom.gap
             closed = geom.mask & (delta > 0)
             w = jnp.abs(_cf.normal_velocity(geom, state.v_guess, g))
-            allow = dt_safety * jnp.maximum(delta, p.delta_c)
+            allow = compression_fraction * jnp.maximum(delta, p.delta_c)
             dt = jnp.minimum(dt, jnp.min(jnp.where(closed & (w > 0), allow / jnp.where(w > 0, w, 1.0), jnp.inf)))
         return dt
 

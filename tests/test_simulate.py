@@ -26,7 +26,7 @@ def _sheared_state(sim, scene, strain):
 def dense():
     """phi = 0.45, lubrication + frictional contacts, sheared until contacts exist."""
     scene = Scene(phi=0.45, n_particles=60, mu=("constant", 1.0), reduced_shear_rate=1.0)
-    sim = make_simulation(scene)
+    sim = make_simulation(scene, cg_tol=1e-10)
     st = _sheared_state(sim, scene, 0.3)
     ev = sim.evaluate(st, sim.params)
     assert int(ev.info["n_contacts"]) > 0, "the fixture needs closed contacts"
@@ -37,7 +37,7 @@ def test_force_and_torque_balance(dense):
     """F_h + F_c = 0 and T_h + T_c = 0 on every particle (eqs 2.1, 2.2)."""
     _, _, _, ev = dense
     assert bool(ev.info["converged"])
-    assert float(ev.info["balance"]) < 1e-7
+    assert float(ev.info["balance"]) < 1e-8
 
 
 def test_contact_forces_sum_to_zero(dense):
@@ -85,7 +85,7 @@ def test_stress_control_matches_rate_control(dense):
     sigma = float(ev.obs["eta"]) * 1.0
     s_scene = dataclasses.replace(scene, control="stress", reduced_shear_rate=None, reduced_stress=sigma)
     s_scene = Scene.from_dict(s_scene.to_dict())
-    ssim = make_simulation(s_scene)
+    ssim = make_simulation(s_scene, cg_tol=1e-10)
     # Same units: rate control at Gamma = 1 has Lc = 6 pi, as stress control does.
     sev = ssim.evaluate(st, ssim.params)
     assert abs(float(sev.gammadot) - 1.0) < 1e-7

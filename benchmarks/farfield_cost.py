@@ -1,0 +1,86 @@
+"""Cost of the far field (FCM + lubrication/contact correction) against the
+near-field-only solve, and the viscosity with the far field on and off.
+
+Per-step cost: wall time per implicit step of sim.advance (compile excluded),
+GMRES iterations and FFT round trips per step (from sim.evaluate at the end
+state). Viscosity: short runs (strain given in the table) from the same packing
+with far field on and off; the errors are statistical (short runs, few
+particles: read them as an indication, not a converged rheology).
+
+Usage: python benchmarks/farfield_cost.py [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from _common import advance_to, write  # noqa: E402
+
+from jaxsusp import packing, simulate  # noqa: E402
+from jaxsusp.scene import Scene  # noqa: E402
+
+
+def measure(scene, strain_warm, strain_run):
+    positions, _ = packing.random_packing(scene)
+    sim = simulate.make_simulation(scene)
+    st0 = sim.init(positions / scene.box_length)
+    t0 = time.perf_counter()
+    st0, st1, cs = advance_to(sim, st0, sim.params, strain_warm)  # compile + warm-up
+    jax.block_until_ready(st1.u)
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, st2, cs = advance_to(sim, st1, sim.params, strain_warm + strain_run)
+    jax.block_until_ready(st2.u)
+    wall = time.perf_counter() - t0
+    steps = int(cs.steps)
+    ev = sim.evaluate(st2, sim.params)
+    return {
+        "N": int(scene.n_particles), "phi": scene.phi, "far_field": scene.far_field,
+        "box_length": float(scene.box_length),
+        "strain": strain_run, "steps": steps, "ms_per_step": 1e3 * wall / max(steps, 1),
+        "first_call_s": t_compile,
+        "iterations_max": int(cs.max_iterations),
+        "iterations_end": int(ev.info["iterations"]),
+        "fft_round_trips_end": int(ev.info.get("fft_round_trips", 0)),
+        "eta": float(cs.mean["eta"]), "eta_hydro": float(cs.mean["eta_hydro"]),
+        "all_converged": bool(cs.all_converged),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    base = dict(mu=("constant", 0.5), reduced_shear_rate=1.0, seed=3)
+    cost_cases = [(100, 0.3)] if args.quick else [(100, 0.3), (200, 0.4), (300, 0.5)]
+    rows = []
+    for n, phi in cost_cases:
+        for ff in (False, True):
+            rows.append(measure(Scene(phi, n_particles=n, far_field=ff, **base), 0.004, 0.01))
+    visc = []
+    for phi in ((0.3,) if args.quick else (0.3, 0.4, 0.5)):
+        for ff in (False, True):
+            visc.append(measure(Scene(phi, n_particles=60, far_field=ff, **base), 0.02, 0.1))
+    table = ["| N | phi | far field | ms/step | steps | GMRES/CG it. (end) | FFT trips/step (end) | first call s |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        table.append(f"| {r['N']} | {r['phi']} | {r['far_field']} | {r['ms_per_step']:.1f} | {r['steps']} | "
+                     f"{r['iterations_end']} | {r['fft_round_trips_end']} | {r['first_call_s']:.1f} |")
+    table += ["", "| phi | N | strain | far field | eta | eta_hydro | converged |", "|---|---|---|---|---|---|---|"]
+    for r in visc:
+        table.append(f"| {r['phi']} | {r['N']} | {r['strain']} | {r['far_field']} | {r['eta']:.3f} | "
+                     f"{r['eta_hydro']:.3f} | {r['all_converged']} |")
+    table.append("")
+    table.append("Viscosities: strain-averaged over a short window after 0.02 strain from a random "
+                 "packing; errors are statistical and not small at this strain. JFSD reference: "
+                 "~1 step/s at N = 200 on 2 cores.")
+    write("farfield_cost", {"cost": rows, "viscosity": visc}, "\n".join(table))
+
+
+if __name__ == "__main__":
+    main()

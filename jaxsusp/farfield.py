@@ -1,0 +1,317 @@
+"""Far-field hydrodynamics: FCM coupled to the near-field correction and the contacts.
+
+DESIGN.md "The velocity solve", FCM scene. Unknowns per particle: the
+disturbance velocity V = (U - U_inf(x), Omega - Omega_inf), (N, 6), as in the
+near-field scene (jaxsusp.hydrodynamics); units a1 = 1, eta0 = 1.
+
+The far field is the rigid-particle FCM grand mobility of jaxsusp.fcm,
+[U; Omega; -E] = M [F; T; S] (disturbance, stresslets S among the unknowns,
+F, T the forces the particles exert on the fluid). Everything that FCM's
+smooth Gaussian pair interaction does not contain is a resistance correction
+R_corr acting on V:
+
+* the pair lubrication of jaxsusp.lubrication.pair_resistance. Those blocks are
+  the SINGULAR terms only, c1/xi + c2 ln(1/xi) of the exact two-sphere
+  functions, tapered (C1) to zero at the lubrication cut-off. FCM's own pair
+  resistance is bounded at contact (the Gaussians overlap smoothly), so it
+  holds no part of those terms: "R_lub(exact) - R_lub(FCM's pair)" is taken
+  as the singular part alone, the standard FCM + lubrication split of
+  Yeo & Maxey 2010 (J. Comput. Phys. 229:2401) and of Stokesian dynamics
+  (Sierou & Brady 2001) with the regular O(1) remainder neglected. Nothing is
+  subtracted: the O(1) difference between the exact pair and FCM's pair is left
+  out, and it is what the squeeze test of tests/test_farfield.py measures
+  (within ~15 % of the exact X11A - X12A from xi = 1e-3 to 1). The taper keeps
+  the correction, and so the step, continuous at the cut-off;
+* the isolated-sphere drag in the scene's near-field operator is NOT a
+  correction: FCM's sigma = a/sqrt(pi), sigma_D give exactly 6 pi eta a,
+  8 pi eta a^3 and the Einstein stresslet; it is subtracted from the operator
+  passed in;
+* the implicit contact springs dt J^T k J of the linearised backward-Euler step
+  (jaxsusp.simulate), a resistance-like term with no far-field counterpart.
+
+With F_tot = b - R_corr V (b = F_c + gammadot R_FE^corr : E_hat + affine
+spring terms: the forcing of the near-field solve without drag), the coupled
+problem is V = M_VF F_tot + M_VS S and rigidity E_inf + E(F_tot, S) = 0, i.e.
+
+    V + M_VF R_corr V - M_VS S = M_VF b,
+       -M_SF R_corr V + M_SS S = E_inf - M_SF b.               (*)
+
+Eliminating S gives the mobility form (I + M R_corr) V = M b + V_shear of
+DESIGN.md, M the rigid-particle mobility (fcm.mobility, with its inner
+stresslet iteration). Solving (*) for (V, S) together instead costs ONE FFT
+round trip per Krylov iteration (fcm.apply) rather than one inner
+conjugate-gradient solve (~10-30 round trips) per outer iteration; the
+solution is the same (tested against fcm.mobility). (*) is not symmetric:
+flexible restarted GMRES (below; iterations and FFT round trips reported),
+right-preconditioned by
+
+    V: (D + R_corr)^-1 D  (the near-field resistance, D the drag: inner PCG
+       with the near-field block-Jacobi preconditioner; exact for the
+       lubrication-stiff pairs since A ~ D^-1 (D + R_corr) when M ~ D^-1),
+    S: the isolated-sphere inverse (20/3) pi eta a^3 of M_SS.
+
+The inner PCG stops on a loose tolerance: the flexible variant keeps the
+outer iteration exact for a preconditioner that changes between iterations.
+
+Stress: S_h = S_FCM (the rigidity stresslets of (*), isolated-sphere Einstein
+stresslet included) + the correction's pair stresslets -R_SU^corr V +
+gammadot R_SE^corr : E_hat; contact stresslets are added by the caller.
+
+Cost per solve: 1 (right-hand side) + GMRES iterations + restarts + 1 (true
+residual) FFT round trips, reported in CoupledInfo.fft_round_trips.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import fcm as _fcm
+from . import solve as _solve
+from .hydrodynamics import E_HAT
+
+__all__ = ["CoupledInfo", "CoupledSolution", "FarFieldModel", "far_field_model", "fgmres"]
+
+
+class CoupledInfo(NamedTuple):
+    """Convergence report of one coupled solve (traced scalars).
+
+    iterations: GMRES iterations (one FFT round trip each).
+    restarts: GMRES cycles run.
+    residual: true relative residual |rhs - A x| / |rhs| of (*), recomputed.
+    converged: residual <= 10 gmres_tol.
+    fft_round_trips: FFT round trips of the whole solve.
+    preconditioner_iterations: inner near-field PCG iterations (no FFT).
+    """
+
+    iterations: jax.Array
+    restarts: jax.Array
+    residual: jax.Array
+    converged: jax.Array
+    fft_round_trips: jax.Array
+    preconditioner_iterations: jax.Array
+
+
+class CoupledSolution(NamedTuple):
+    """velocity (N, 6): disturbance V; stresslets (N, 3, 3): FCM rigidity
+    stresslets S (traceless symmetric, Einstein part included, no correction
+    part); info: CoupledInfo."""
+
+    velocity: jax.Array
+    stresslets: jax.Array
+    info: CoupledInfo
+
+
+def _norm(x):
+    return jnp.sqrt(jnp.sum(x * x))
+
+
+def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart: int, max_restarts: int):
+    """Flexible restarted GMRES (Saad 1993) for A x = b, flat vectors.
+
+    Args:
+      matvec: x -> A x, (n,) -> (n,).
+      b: (n,) right-hand side.
+      precondition: r -> (z, inner_iterations), z ~ A^-1 r (may vary between calls).
+      x0: (n,) initial guess.
+      rtol: stop when the residual estimate |b - A x| <= rtol |b|.
+      restart: Krylov dimension per cycle (static); max_restarts: cycle cap (static).
+    Returns:
+      (x, iterations, cycles, inner_iterations). Gram-Schmidt is classical with
+      one re-orthogonalisation (CGS2), vectorised over the masked basis.
+    """
+    n = b.shape[0]
+    b_norm = _norm(b)
+    target = rtol * jnp.where(b_norm > 0, b_norm, 1.0)
+    rows = jnp.arange(restart + 1)
+
+    def cycle(carry):
+        x, its, cycles, inner, _ = carry
+        r = b - matvec(x)
+        beta = _norm(r)
+        basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(r / jnp.where(beta > 0, beta, 1.0))
+        zs = jnp.zeros((restart, n), b.dtype)
+        hess = jnp.zeros((restart, restart), b.dtype)  # R factor after the Givens rotations
+        cs = jnp.zeros(restart, b.dtype)
+        sn = jnp.zeros(restart, b.dtype)
+        g = jnp.zeros(restart + 1, b.dtype).at[0].set(beta)
+
+        def cond(c):
+            j, *_, g, _ = c
+            return (j < restart) & (jnp.abs(g[j]) > target)
+
+        def body(c):
+            j, basis, zs, hess, cs, sn, g, inner = c
+            z, k = precondition(basis[j])
+            w = matvec(z)
+            mask = rows <= j
+            coef = jnp.where(mask, basis @ w, 0.0)
+            w = w - coef @ basis
+            coef2 = jnp.where(mask, basis @ w, 0.0)
+            w = w - coef2 @ basis
+            h_next = _norm(w)
+            col = (coef + coef2).at[j + 1].set(h_next)
+            basis = basis.at[j + 1].set(w / jnp.where(h_next > 0, h_next, 1.0))
+
+            def rotate(i, col):
+                a, bb = col[i], col[i + 1]
+                on = i < j
+                col = col.at[i].set(jnp.where(on, cs[i] * a + sn[i] * bb, a))
+                return col.at[i + 1].set(jnp.where(on, -sn[i] * a + cs[i] * bb, bb))
+
+            col = jax.lax.fori_loop(0, restart, rotate, col)
+            a, bb = col[j], col[j + 1]
+            den = jnp.sqrt(a * a + bb * bb)
+            c_j = jnp.where(den > 0, a / jnp.where(den > 0, den, 1.0), 1.0)
+            s_j = jnp.where(den > 0, bb / jnp.where(den > 0, den, 1.0), 0.0)
+            col = col.at[j].set(den).at[j + 1].set(0.0)
+            g = g.at[j + 1].set(-s_j * g[j]).at[j].set(c_j * g[j])
+            return (j + 1, basis, zs.at[j].set(z), hess.at[:, j].set(col[:restart]),
+                    cs.at[j].set(c_j), sn.at[j].set(s_j), g, inner + k)
+
+        j, _, zs, hess, _, _, g, inner = jax.lax.while_loop(
+            cond, body, (jnp.zeros((), jnp.int32), basis, zs, hess, cs, sn, g, inner))
+        active = jnp.arange(restart) < j
+        tri = jnp.where(active[:, None] & active[None, :], hess, jnp.eye(restart, dtype=b.dtype))
+        y = jax.scipy.linalg.solve_triangular(tri, jnp.where(active, g[:restart], 0.0), lower=False)
+        return x + y @ zs, its + j, cycles + 1, inner, jnp.abs(g[j])
+
+    def more(carry):
+        _, _, cycles, _, estimate = carry
+        return (cycles < max_restarts) & (estimate > target)
+
+    zero = jnp.zeros((), jnp.int32)
+    x, its, cycles, inner, _ = jax.lax.while_loop(
+        more, cycle, (x0, zero, zero, zero, jnp.asarray(jnp.inf, b.dtype)))
+    return x, its, cycles, inner
+
+
+@dataclasses.dataclass(frozen=True)
+class FarFieldModel:
+    """Coupled FCM + correction solver of one scene (static; see far_field_model).
+
+    fcm: the jaxsusp.fcm.FCMSolver.
+    drag: (N, 6) isolated-sphere drag D = (6 pi a, 6 pi a, 6 pi a, 8 pi a^3, ...).
+    einstein: (N, 3, 3) isolated-sphere stresslet per unit shear rate,
+      (20/3) pi a^3 E_hat (the part of hydrodynamics.stresslets FCM already has).
+    solve(positions, strain_offset, near_apply, near_precondition, forcing,
+          gammadot, v_guess=None) -> CoupledSolution, see its docstring.
+    """
+
+    fcm: _fcm.FCMSolver
+    drag: jax.Array
+    einstein: jax.Array
+    solve: Callable
+
+
+def far_field_model(
+    radii,
+    box_length: float,
+    *,
+    fcm_tol: float = 1e-3,
+    n_grid: int | None = None,
+    gmres_tol: float = 1e-6,
+    restart: int = 40,
+    max_restarts: int = 10,
+    precondition_tol: float = 1e-3,
+    precondition_maxiter: int = 200,
+) -> FarFieldModel:
+    """Build the coupled far-field solve (eta0 = 1, lengths in a1).
+
+    Args:
+      radii: (N,) particle radii (numpy or concrete).
+      box_length: cubic box side L.
+      fcm_tol: FCM Gaussian accuracy (grid spacing and window,
+        fcm.grid_for_accuracy / support_half_width); 1e-3 gives ~0.1 % self
+        mobilities (benchmarks/fcm_error_vs_runtime.py).
+      n_grid: FCM grid points per side (None: from fcm_tol).
+      gmres_tol: relative residual target of (*).
+      restart, max_restarts: GMRES Krylov dimension and cycle cap (static).
+      precondition_tol, precondition_maxiter: inner near-field PCG of the
+        preconditioner (a loose tolerance is enough: flexible GMRES).
+    Raises:
+      ValueError: non-positive radii or box, bad tolerances, or an FCM window
+        that does not fit the grid (box too small for the particles).
+    """
+    radii_np = np.asarray(radii, dtype=float)
+    if radii_np.ndim != 1 or radii_np.size < 1 or np.any(radii_np <= 0):
+        raise ValueError(f"radii must be a non-empty 1-D array of positive radii, got shape {radii_np.shape}")
+    if not 0.0 < gmres_tol < 1.0 or not 0.0 < precondition_tol < 1.0:
+        raise ValueError(f"gmres_tol and precondition_tol must lie in (0, 1), got {gmres_tol}, {precondition_tol}")
+    if restart < 1 or max_restarts < 1:
+        raise ValueError(f"restart and max_restarts must be >= 1, got {restart}, {max_restarts}")
+    solver = _fcm.fcm_solver(float(box_length), n_grid, radii_kinds=tuple(np.unique(radii_np)), tol=fcm_tol)
+    n = radii_np.size
+    a = jnp.asarray(radii_np)
+    drag = jnp.concatenate([jnp.repeat((6 * math.pi * a)[:, None], 3, 1),
+                            jnp.repeat((8 * math.pi * a**3)[:, None], 3, 1)], axis=1)
+    einstein_scale = (20.0 / 3.0) * math.pi * a**3
+    einstein = einstein_scale[:, None, None] * E_HAT
+    apply_fcm = solver.apply
+
+    def project(s):
+        sym = 0.5 * (s + jnp.swapaxes(s, -1, -2))
+        return sym - jnp.trace(sym, axis1=-2, axis2=-1)[..., None, None] * jnp.eye(3) / 3.0
+
+    def split(x):
+        return x[: 6 * n].reshape(n, 6), x[6 * n:].reshape(n, 3, 3)
+
+    def join(v, s):
+        return jnp.concatenate([v.reshape(-1), s.reshape(-1)])
+
+    def solve(positions, strain_offset, near_apply, near_precondition, forcing, gammadot, v_guess=None):
+        """Coupled velocity solve (*) at one configuration.
+
+        Args:
+          positions: (N, 3) Cartesian centres (a1) on the sheared lattice of
+            offset ``strain_offset``.
+          near_apply: V -> (D + R_corr) V, the scene's near-field operator
+            (drag + pair lubrication blocks + dt J^T k J), (N, 6) -> (N, 6).
+          near_precondition: r -> approx (D + R_corr)^-1 r (block Jacobi).
+          forcing: (N, 6) b = F_c + gammadot R_FE^corr : E_hat + affine spring
+            terms (forces/torques on the particles; no drag part).
+          gammadot: shear rate of the ambient flow u = gammadot y e_x.
+          v_guess: (N, 6) warm start of V (None: zero).
+        Returns:
+          CoupledSolution(V, S_FCM, info).
+        """
+        e_inf = gammadot * E_HAT
+
+        def correction(v):
+            return near_apply(v) - drag * v
+
+        def mobility(v6, s):
+            u, om, e = apply_fcm(positions, a, v6[:, :3], v6[:, 3:], s, strain_offset)
+            return jnp.concatenate([u, om], axis=1), project(e)
+
+        def matvec(x):
+            v, s = split(x)
+            s = project(s)
+            w, e = mobility(-correction(v), s)
+            return join(v - w, -e)
+
+        def precondition(r):
+            r_v, r_s = split(r)
+            z_v, info = _solve.pcg(near_apply, drag * r_v, near_precondition,
+                                   tol=precondition_tol, maxiter=precondition_maxiter)
+            return join(z_v, einstein_scale[:, None, None] * project(r_s)), info.iterations
+
+        w_b, e_b = mobility(forcing, jnp.zeros((n, 3, 3), forcing.dtype))
+        rhs = join(w_b, project(e_inf[None] + e_b))
+        v0 = jnp.zeros((n, 6), forcing.dtype) if v_guess is None else v_guess
+        # Isolated-sphere stresslets: the dilute solution, a good start.
+        x0 = join(v0, gammadot * einstein)
+        x, its, cycles, inner = fgmres(matvec, rhs, precondition, x0, gmres_tol, restart, max_restarts)
+        rhs_norm = _norm(rhs)
+        res = _norm(rhs - matvec(x)) / jnp.where(rhs_norm > 0, rhs_norm, 1.0)
+        res = jnp.where(rhs_norm > 0, res, 0.0)
+        v, s = split(x)
+        info = CoupledInfo(iterations=its, restarts=cycles, residual=res, converged=res <= 10 * gmres_tol,
+                           fft_round_trips=its + cycles + 2, preconditioner_iterations=inner)
+        return CoupledSolution(v, project(s), info)
+
+    return FarFieldModel(solver, drag, einstein, solve)
