@@ -19,17 +19,21 @@ different schemes stay close, i.e. the chaotic divergence does not swamp the
 discretisation error). The observable is the strain-weighted mean viscosity
 over the window, ``cs.mean["eta"]``.
 
-Reference: the implicit run at the smallest step of its ladder (dt_ref). Not the
-adaptive integrator at rtol = 1e-8: (i) it is the most expensive point by far
+Reference: the first-order Richardson extrapolation of the implicit pair with
+the two smallest steps h1 < h2 of its ladder, eta* = eta(h1) + (eta(h1) -
+eta(h2)) h1/(h2 - h1). Not the smallest-dt run alone: its own error (~|eta(h1)
+- eta(h2)|) turned out larger than the explicit scheme's errors at its smaller
+steps. Not the adaptive integrator at rtol = 1e-8: (i) it is the most expensive point by far
 (the stiff contact mode makes Tsit5 stability-limited, with many rejections),
 and (ii) its limit is not exactly the fixed-step one: it resets opened springs
 and cuts slipping springs back only at its chunk boundaries (integrators.py),
 so it converges to a slightly different model. Both fixed-step schemes are
 first-order consistent discretisations of the same equations, so they share
-the limit dt -> 0. The reference's own error is estimated by Richardson for a
-first-order scheme, |eta(dt_ref) - eta*| ~ |eta(2 dt_ref) - eta(dt_ref)| (the
-"floor"); points whose error is below 3x the floor are flagged and left out of
-the order fits.
+the limit dt -> 0. The uncertainty of the reference (the "floor") is the
+distance to the same extrapolation of the explicit pair with the two smallest
+steps (an independent estimate of the same limit); points whose error is below
+3x the floor are flagged and left out of the order fits, as is the implicit
+reference pair (its slope is 1 by construction).
 
 Error = |eta_window - eta_ref|. Observed order: least-squares slope of
 log(error) against log(dt) (log(rtol) for the adaptive runs) over the finite
@@ -37,12 +41,18 @@ points above the floor. A run is "unstable" if it produced NaN/inf or its gap
 fell below 0.2 hr (the asperity wall); such points are kept in the table and
 left out of the fits.
 
-Wall time: best of up to 3 timed calls (repeated while cheap) of the jitted
-``sim.advance`` from the start state; compilation is done by a first call to a
-strain 1e-6 past the start and reported apart. Note: ``scene.dt`` is static
-(closed over by the jitted stepper), so every step size compiles again.
+Wall time: best of up to 3 timed passes (repeated while cheap) over the
+window from the start state, each pass a sequence of jitted ``sim.advance``
+calls of --piece strain (0.01; --adaptive-piece 0.0025 for the adaptive runs,
+whose chunking then follows the piece); compilation is done by a first call to
+a strain 1e-6 past the start and reported apart. A run stops between calls once
+it has used --budget seconds (240 s) and is reported "over budget" with the
+strain it reached (not fitted). Note: ``scene.dt`` is static (closed over by
+the jitted stepper), so every step size compiles again.
 
-Outputs: results/error_vs_runtime.{json,md} and results/error_vs_runtime.png.
+Outputs: results/error_vs_runtime.{json,md} and results/error_vs_runtime.png
+(results/error_vs_runtime.partial.json after every run while it works; the
+report can be redone from either with --from-json).
 The machine is shared: timings are noisy (see the load average in the json).
 
 Usage: python benchmarks/error_vs_runtime.py [--sections a b c] [--full]
@@ -181,14 +191,17 @@ def presheared_state(base, preshear):
     return st, info
 
 
-def deterministic(base, start, window, implicit_dts, euler_dts, rtols, piece, budget_s, fixed_step=True):
+def deterministic(base, start, window, implicit_dts, euler_dts, rtols, piece, budget_s, fixed_step=True,
+                  adaptive_piece=None, on_row=lambda rows: None):
     """Sections a (fixed_step: both ladders and automatic steps) and b (rtols).
 
     Without section a only the two smallest implicit steps run (the reference
-    and its Richardson partner)."""
+    and its Richardson partner). ``on_row(rows)`` is called after every run.
+    The adaptive runs use ``adaptive_piece`` (shorter calls: the wall budget is
+    checked between calls, and a tight-tolerance call can take many minutes)."""
     g0 = float(start.strain)
     end = g0 + window
-    rows = []
+    rows = _Rows(on_row)
     for dt in implicit_dts if fixed_step else sorted(implicit_dts)[:2]:
         start, r = run_case(base.replace(integrator="implicit", dt=dt), start, end, "implicit", dt, piece, budget_s)
         rows.append(r)
@@ -201,10 +214,23 @@ def deterministic(base, start, window, implicit_dts, euler_dts, rtols, piece, bu
         start, r = run_case(base.replace(integrator="euler", dt=None), start, end, "euler", None, piece, budget_s)
         rows.append(r)
     for rtol in rtols:
-        start, r = run_case(base.replace(integrator="adaptive", dt=None, rtol=rtol, atol=1e-4 * rtol), start, end, "adaptive", rtol, piece, budget_s)
+        start, r = run_case(base.replace(integrator="adaptive", dt=None, rtol=rtol, atol=1e-4 * rtol), start, end, "adaptive", rtol,
+                            adaptive_piece or piece, budget_s)
         rows.append(r)
 
-    return rows
+    return list(rows)
+
+
+class _Rows(list):
+    """A list that reports every append (incremental results)."""
+
+    def __init__(self, on_row):
+        super().__init__()
+        self._on_row = on_row
+
+    def append(self, row):
+        super().append(row)
+        self._on_row(list(self))
 
 
 def richardson(rows, scheme):
@@ -439,7 +465,9 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--piece", type=float, default=0.01, help="strain per jitted call inside a window")
     ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 240, full 1800)")
-    ap.add_argument("--from-json", default=None, help="redo the analysis, tables and plot from a previous results json")
+    ap.add_argument("--adaptive-piece", type=float, default=0.0025, help="strain per call for the adaptive runs")
+    ap.add_argument("--from-json", default=None, help="redo the analysis, tables and plot from a results json "
+                    "(also results/error_vs_runtime.partial.json, written after every run)")
     args = ap.parse_args()
     if args.from_json:
         import json
@@ -463,11 +491,23 @@ def main():
     start, pre = presheared_state(base, args.preshear)
     raw = dict(scene=base.to_dict(), preshear=pre, window=window, start_strain=float(start.strain), deterministic=[],
                statistical=[], statistical_info={}, timings={})
+    partial = os.path.join(RESULTS, "error_vs_runtime.partial.json")
+
+    def checkpoint(rows=None):
+        import json
+
+        if rows is not None:
+            raw["deterministic"] = rows
+        os.makedirs(RESULTS, exist_ok=True)
+        with open(partial, "w") as f:
+            json.dump(dict(raw, load_average=os.getloadavg(), total_s=time.perf_counter() - t_all), f, indent=1, default=float)
+
     if "a" in args.sections or "b" in args.sections:
         t0 = time.perf_counter()
         raw["deterministic"] = deterministic(base, start, window, implicit_dts, euler_dts,
                                              rtols if "b" in args.sections else [], args.piece, budget,
-                                             fixed_step="a" in args.sections)
+                                             fixed_step="a" in args.sections, adaptive_piece=args.adaptive_piece,
+                                             on_row=checkpoint)
         raw["timings"]["deterministic_s"] = time.perf_counter() - t0
     if "c" in args.sections:
         t0 = time.perf_counter()
@@ -478,6 +518,8 @@ def main():
         raw["timings"]["statistical_s"] = time.perf_counter() - t0
     raw["load_average"] = os.getloadavg()
     report(raw, time.perf_counter() - t_all)
+    if os.path.exists(partial):
+        os.remove(partial)
 
 
 if __name__ == "__main__":

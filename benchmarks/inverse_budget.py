@@ -1,7 +1,7 @@
 """Simulation-based fit of Lc: parameter error against simulation budget (inverse.simfit).
 
 Problem: phi = 0.45, Brizmer friction (eq. 2.11), rate control at Gamma_ref = 1 and 3
-(two flow-curve points on one Simulation), windows at the fixed step dt = 1e-3
+(two flow-curve points on one Simulation), windows at the fixed step dt = 5e-4
 (pre-shear with the automatic step). The truth is
 Lc = 1.5 Lc_ref (theta_true = ln 1.5). Targets are made by the simulator at the truth
 from an INDEPENDENT target ensemble (other seeds), with the same window protocol
@@ -42,6 +42,9 @@ from jaxsusp.scene import Scene  # noqa: E402
 GAMMAS = (1.0, 3.0)
 THETA_TRUE = math.log(1.5)
 RELAX = 0.01
+# dt = 1e-3 overran the contact wall in a window from one of 16 pre-sheared N = 40 states
+# (a near-wall contact event); 5e-4 held in all of them.
+DT = 5e-4
 
 
 def _scan(fit_ens, windows, m_tangent):
@@ -91,11 +94,11 @@ def main():
     preshear = 0.2 if args.quick else 0.5
     m_max = max(ms)
     m_tan = min(4, m_max)
-    base = Scene(phi=0.45, n_particles=n, mu=("brizmer",), reduced_shear_rate=1.0, dt=1e-3)
+    base = Scene(phi=0.45, n_particles=n, mu=("brizmer",), reduced_shear_rate=1.0, dt=DT)
     t_all = time.perf_counter()
 
     t0 = time.perf_counter()
-    # Pre-shear with the automatic (gap- and compression-bounded) step; windows at dt = 1e-3.
+    # Pre-shear with the automatic (gap- and compression-bounded) step; windows at dt = DT.
     fit_ens = [sf.presheared_ensemble(base.replace(reduced_shear_rate=g), m_max, preshear, seed0=100 * i,
                                       preshear_step="auto")
                for i, g in enumerate(GAMMAS)]
@@ -169,7 +172,7 @@ def main():
 
     lines = [
         f"Fit of ln(Lc/Lc_ref) (truth ln 1.5 = {THETA_TRUE:.4f}), N = {n}, phi = 0.45, Brizmer law, "
-        f"rate control at Gamma_ref = {GAMMAS}, dt = 1e-3, pre-shear {preshear} (automatic step), relax {RELAX}; "
+        f"rate control at Gamma_ref = {GAMMAS}, dt = {DT}, pre-shear {preshear} (automatic step), relax {RELAX}; "
         f"targets from an independent {m_max}-member ensemble per point at the truth (its error enters the weights).",
         "",
         "| members M | window | budget (member-strain) | wall [s] | theta | sigma | error | error/sigma | chi2 | iters | FD rel. err. |",
@@ -200,7 +203,7 @@ def main():
               f"pre-shear {t_pre:.0f} s; total {wall:.0f} s; peak RSS {peak_rss_mb():.0f} MiB"]
     table = "\n".join(lines)
     payload = dict(
-        setup=dict(n_particles=n, phi=0.45, law="brizmer 0.27 0.35", gammas=GAMMAS, dt=1e-3, preshear=preshear,
+        setup=dict(n_particles=n, phi=0.45, law="brizmer 0.27 0.35", gammas=GAMMAS, dt=DT, preshear=preshear,
                    relax=RELAX, theta_true=THETA_TRUE, members=ms, fit_windows=fit_windows,
                    scan_windows=scan_windows, quick=args.quick),
         rows=rows, crn_rows=crn_rows, scan=scan, members_needed_for_sigma_0p1={str(w): m for w, m in needed.items()},

@@ -24,7 +24,8 @@ difference (relative step 1e-3, same start state) beside it for information
 by more than round-off; only finiteness is a pass criterion).
 
 A case FAILS if: it raises, any chunk is non-finite, min gap < 0.2 hr, CG did
-not converge, or the derivative is not finite. A case whose run exceeds the
+not converge, the derivative is not finite, or the step size collapses (one
+chunk of --chunk strain needs more than --max-steps steps). A case whose run exceeds the
 wall budget (--budget seconds) is reported as INCOMPLETE with the strain it
 reached (too slow is not unstable, but it is reported). Nothing is hidden: every
 case gets a row, failures say what happened.
@@ -78,6 +79,8 @@ def cases(n):
         out.append((f"stress={s:g}", "stress control", kw))
     for phi in (0.3, 0.4, 0.5, 0.56):
         out.append((f"phi={phi:g}", "volume fraction", {**base, "phi": phi}))
+    # The densest case again in a bigger box: separates a small-box artefact from the physics.
+    out.append((f"phi=0.56 N={max(100, n)}", "volume fraction", {**base, "phi": 0.56, "n_particles": max(100, n)}))
     for mu in (0.0, 2.0, 5.0, 10.0, math.inf):
         out.append((f"mu={mu:g}", "constant mu", {**base, "mu": ("constant", mu)}))
     for g in (1e-3, 1.0, 1e3):
@@ -96,15 +99,20 @@ def structural_key(scene):
 
 
 class Sims:
-    """Compiled simulations shared by cases that differ in traced parameters only."""
+    """Compiled simulations shared by cases that differ in traced parameters only.
 
-    def __init__(self):
+    ``max_steps`` caps the steps of one advance() call (one chunk): a chunk that
+    hits it has not reached its strain, which the suite reports as a step-size
+    collapse instead of waiting for it."""
+
+    def __init__(self, max_steps):
         self._sims = {}
+        self.max_steps = max_steps
 
     def get(self, scene):
         key = structural_key(scene)
         if key not in self._sims:
-            self._sims[key] = make_simulation(key)
+            self._sims[key] = make_simulation(key, max_steps=self.max_steps)
         sim = self._sims[key]
         own = make_simulation(scene).params  # the case's exact parameters
         if jax.tree_util.tree_structure(own) != jax.tree_util.tree_structure(sim.params):
@@ -137,6 +145,8 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
             finite &= bool(cs.finite)
             conv &= bool(cs.all_converged)
             gmin = min(gmin, float(cs.min_gap_over_hr))
+            if gmin < GAP_FLOOR and "first_bad_gap_strain" not in rec:
+                rec["first_bad_gap_strain"] = float(st_new.strain)
             it_max = max(it_max, int(cs.max_iterations))
             res_max = max(res_max, float(cs.max_residual))
             steps += int(cs.steps)
@@ -146,6 +156,11 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
             rates.append(float(cs.mean["reduced_shear_rate"]))
             st = st_new
             reached = float(st.strain)
+            if int(cs.steps) >= sims.max_steps and reached < target - 1e-9:
+                rec["problems"].append(f"step-size collapse: {sims.max_steps} steps did not cover the chunk to strain "
+                                       f"{target:.4g} (reached {reached:.6g})")
+                rec["step_collapse"] = True
+                break
             if not bool(cs.finite):
                 rec["problems"].append(f"non-finite state in the chunk ending at strain {reached:.4g}")
                 break
@@ -167,7 +182,8 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
         elif wall > budget and reached < strain - 1e-9:
             rec["problems"].append(f"wall budget {budget:.0f} s spent at strain {reached:.4g} of {strain}")
         if gmin < GAP_FLOOR:
-            rec["problems"].append(f"min gap {gmin:.3g} hr < {GAP_FLOOR} hr")
+            rec["problems"].append(f"min gap {gmin:.3g} hr < {GAP_FLOOR} hr (first in the chunk ending at strain "
+                                   f"{rec['first_bad_gap_strain']:.3g})")
         if not conv:
             rec["problems"].append(f"CG not converged (max residual {res_max:.2e}, max iterations {it_max})")
         # Forward-mode derivative of the window-averaged eta with respect to Lc.
@@ -196,6 +212,7 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
             if not math.isfinite(dlog):
                 rec["problems"].append("forward-mode derivative d eta/d Lc is not finite")
         failed = (not finite) or gmin < GAP_FLOOR or (not conv) or (finite and not rec.get("jvp_finite", False))
+        failed |= rec.get("step_collapse", False)
         if failed:
             rec["status"] = "FAIL"
         elif reached < strain - 1e-9:
@@ -231,6 +248,7 @@ def main():
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--strain", type=float, default=None)
     ap.add_argument("--chunk", type=float, default=0.01)
+    ap.add_argument("--max-steps", type=int, default=20_000, help="steps per chunk before a step-size collapse is declared")
     ap.add_argument("--jvp-window", type=float, default=None)
     ap.add_argument("--budget", type=float, default=None, help="wall seconds per case run (default 300, full 3000)")
     ap.add_argument("--only", nargs="+", default=None, help="run only the cases whose name contains one of these")
@@ -245,15 +263,21 @@ def main():
     todo = cases(n)
     if args.only:
         todo = [c for c in todo if any(s in c[0] for s in args.only)]
-    sims = Sims()
+    sims = Sims(args.max_steps)
     t0 = time.perf_counter()
-    recs = [run_case(sims, name, cat, kw, strain, args.chunk, jvp_window, budget, args.jvp_dt) for name, cat, kw in todo]
-    total = time.perf_counter() - t0
+    recs = []
+    for name, cat, kw in todo:
+        recs.append(run_case(sims, name, cat, kw, strain, args.chunk, jvp_window, budget, args.jvp_dt))
+        # Written after every case: a killed suite keeps what it measured.
+        emit(args, recs, len(todo), n, strain, jvp_window, budget, time.perf_counter() - t0)
+
+
+def emit(args, recs, n_todo, n, strain, jvp_window, budget, total):
     head = (f"N = {n}, strain {strain} from a fresh random packing (chunks of {args.chunk}), implicit integrator with "
             f"its automatic step; derivative window {jvp_window} strain "
             f"({'automatic step' if args.jvp_dt is None else f'fixed dt = {args.jvp_dt:g}'}). Wall times on 2 shared cores (load average "
             f"{os.getloadavg()[0]:.1f} at the end): noisy. 'first chunk' includes compilation when the case opened a new "
-            "compiled group. Pass: finite, min gap >= 0.2 hr, CG converged, finite derivative.")
+            "compiled group. Pass: finite, min gap >= 0.2 hr, CG converged, finite derivative, no step-size collapse.")
     lines = [head, "", "| case | kind | status | strain | steps | min gap/hr | max CG it | CG conv | finite | wall (s) | first chunk (s) "
              "| eta | Gamma mean | d eta/d ln Lc (jvp) | (FD) | what happened |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -265,10 +289,12 @@ def main():
             g(r, "deta_dlnLc", ".4g"), g(r, "deta_dlnLc_fd", ".4g"), "; ".join(r["problems"]) or "-"]) + " |")
     n_fail = sum(r["status"] == "FAIL" for r in recs)
     n_inc = sum(r["status"] == "INCOMPLETE" for r in recs)
-    lines += ["", f"{len(recs)} cases: {len(recs) - n_fail - n_inc} ok, {n_fail} FAIL, {n_inc} INCOMPLETE; "
+    done = "" if len(recs) == n_todo else f" (PARTIAL: {len(recs)} of {n_todo} cases run so far)"
+    lines += ["", f"{len(recs)} cases{done}: {len(recs) - n_fail - n_inc} ok, {n_fail} FAIL, {n_inc} INCOMPLETE; "
               f"total {total:.0f} s, peak RSS {peak_rss_mb():.0f} MiB."]
-    write(args.name, dict(n=n, strain=strain, chunk=args.chunk, jvp_window=jvp_window, jvp_dt=args.jvp_dt, budget_s=budget, cases=recs,
-                            total_s=total, load_average=os.getloadavg()), "\n".join(lines))
+    write(args.name, dict(n=n, strain=strain, chunk=args.chunk, jvp_window=jvp_window, jvp_dt=args.jvp_dt, budget_s=budget,
+                          max_steps=args.max_steps, cases=recs, complete=len(recs) == n_todo, total_s=total,
+                          load_average=os.getloadavg()), "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -20,7 +20,10 @@ this module differentiates *short windows* in forward mode:
    (eta, mu_mean, ...; :data:`jaxsusp.simulate.OBSERVABLES`) are the outputs.
    Their derivatives with respect to log Lc, log delta_c (and log Sigma_12
    under stress control) come from ``jax.jvp`` through ``sim.advance``, one
-   tangent per parameter (no reverse-mode tape). The ensemble mean is the
+   tangent per parameter (no reverse-mode tape). Under stress control the
+   carried shear rate of the start state is rescaled by Sigma/Sigma_ref, so
+   that the discrete window keeps the similarity eta_S(Sigma, Lc) =
+   eta_S(k Sigma, k Lc) of the dynamics exactly (tested). The ensemble mean is the
    *simulation surrogate* of the flow curve at that point, with the standard
    error of the mean, std/sqrt(M), for values and Jacobian.
 3. :func:`finite_difference_check`: every such Jacobian against central
@@ -51,6 +54,13 @@ one. Two ways of using it:
   steady microstructure of the fitted parameters: the fixed point is the
   steady-state match, while the short-window Jacobian (which underestimates
   the slow part of the response) only sets the step and the error bars.
+
+The fixed step is the user's choice and is not bounded by the gaps: a step
+that is fine for most states can overrun the contact wall (0.8 hr) in a rare
+near-wall event, which then shows as a SimulationFailure naming the member
+(measured: dt = 1e-3 failed in one of 16 N = 40 members at Gamma = 1 after a
+0.5 pre-shear, 5e-4 held; the pre-shear itself can use the automatic step,
+``preshear_step="auto"``).
 
 Units: simulator units (a1 = 1, eta0 = 1; rate control Lc = 6 pi/Gamma, stress
 control Lc = 6 pi with the imposed stress = Sigma_12/Sigma_c). Parameters are
@@ -420,8 +430,9 @@ def presheared_ensemble(
         and the contact compression, on a second Simulation with dt = None; the
         states are then moved to the fixed-step Simulation by a neighbour
         reallocation). "auto" costs one more compilation but is safer where a
-        fixed step can overrun the contact wall over a long pre-shear (low Gamma,
-        stiff contacts) and takes fewer steps.
+        fixed step can overrun the contact wall over a long pre-shear (rare
+        near-wall contact events; stiff contacts at low Gamma). The windows still
+        use the fixed dt, which must then be small enough for such states.
       cg_tol: velocity-solve tolerance of the Simulation (shared between
         scenes that differ only in drive, delta_c/hr and seed).
       simulation: a prebuilt Simulation of a compatible scene (same phi, N,
@@ -1083,6 +1094,7 @@ class ContactFit:
       observable: the fitted observable.
       ensembles: the P ensembles as last evaluated (re-sheared ones with
         ``reshear_strain > 0``; the inputs otherwise).
+      messages: rejected (failed) trials and parameters left on their bound.
     """
 
     wrt: tuple
@@ -1113,6 +1125,7 @@ class ContactFit:
     wall_s: float
     observable: str
     ensembles: tuple
+    messages: tuple = ()
 
     def sigma_c(self, sigma_c_ref: float) -> tuple[float, float]:
         """Sigma_c = lc_ratio x sigma_c_ref (eq. 3.5: Lc = 6 pi a1^2 Sigma_c), with its error.
@@ -1137,6 +1150,7 @@ class ContactFit:
         if self.gradient_check is not None:
             worst = max(c.max_rel_error for c in self.gradient_check)
             lines.append(f"  forward mode vs central differences (CRN): max relative error {worst:.2e}")
+        lines += [f"  NOTE: {m}" for m in self.messages]
         return "\n".join(lines)
 
 
@@ -1171,6 +1185,7 @@ def fit_contact_parameters(
     max_iter: int = 10,
     step_tol: float = 0.05,
     max_step: float = 1.0,
+    theta_bound: float = 3.0,
     reshear_strain: float = 0.0,
     check_gradients: bool = True,
     fd_step: float = 1e-5,
@@ -1183,10 +1198,15 @@ def fit_contact_parameters(
     p = p_ref exp(theta) (:func:`params_at`), and s_i^2 = (dt_i/t_i)^2 +
     (se_i/y_i)^2 (target error and ensemble error). Steps: Gauss-Newton with
     Levenberg-Marquardt damping, A = (d ln y/d theta)/s from the forward-mode
-    Jacobian, delta = (A^T A + lambda diag A^T A)^-1 A^T r, each component
-    clipped to ``max_step``; with ``reshear_strain = 0`` (sample-average
+    Jacobian, delta = (A^T A + lambda diag A^T A)^-1 A^T r, scaled to a trust
+    radius (``max_step`` in ln p, halved on each rejection) and kept inside
+    |theta_k| <= ``theta_bound``; with ``reshear_strain = 0`` (sample-average
     approximation, deterministic) a step that raises chi2 is rejected and
-    lambda raised. Converged when every |delta_k| < step_tol sigma_k.
+    lambda raised. A trial whose simulation fails (non-finite state, or a
+    non-positive observable) is rejected too, the states restored. Converged
+    when every |delta_k| < step_tol sigma_k; a parameter left on its bound is
+    reported (not converged: the data pull it beyond the window protocol's
+    trusted range, typically because the noise exceeds the signal).
     Covariance (J^T W J)^-1 at the last evaluation; a parameter whose sigma
     exceeds ``weak_threshold`` (ln units) is reported as weakly identified,
     with the sensitivity behind it (see ContactFit.identifiability).
@@ -1201,7 +1221,8 @@ def fit_contact_parameters(
       window, relax: window protocol (:func:`window_response`).
       observable: a positive observable of :data:`jaxsusp.simulate.OBSERVABLES`.
       max_iter: evaluations of the surrogate (each M x P x K tangent windows).
-      step_tol, max_step: convergence threshold (in sigma) and step clip (ln units).
+      step_tol, max_step: convergence threshold (in sigma) and trust radius (ln units).
+      theta_bound: largest |ln p/p_ref| tried (3: a factor 20).
       reshear_strain: strain sheared at the current parameters before each
         evaluation (0: fixed states; > 0: the windows start from the steady
         microstructure of the current iterate).
@@ -1234,6 +1255,9 @@ def fit_contact_parameters(
         raise ValueError(f"max_iter = {max_iter!r} must be an integer >= 1")
     step_tol = _positive_finite("step_tol", step_tol)
     max_step = _positive_finite("max_step", max_step)
+    theta_bound = _positive_finite("theta_bound", theta_bound)
+    if np.any(np.abs(theta) > theta_bound):
+        raise ValueError(f"theta0 = {theta0!r} lies outside |theta| <= theta_bound = {theta_bound}")
     reshear_strain = _positive_finite("reshear_strain", reshear_strain, allow_zero=True)
     weak_threshold = _positive_finite("weak_threshold", weak_threshold)
     if "log_delta_c" in wrt:
@@ -1284,7 +1308,7 @@ def fit_contact_parameters(
     current = reshear(current, theta)
     ev = evaluate(theta, current)
     history = [(theta.copy(), ev["chi2"])]
-    lam, radius, converged, n_iter = 1e-3, max_step, False, 1
+    lam, radius, converged, n_iter, messages = 1e-3, max_step, False, 1, []
     while n_iter < max_iter:
         a, r = ev["a"], ev["r"]
         ata = a.T @ a
@@ -1296,21 +1320,36 @@ def fit_contact_parameters(
         if np.all(np.abs(step) < step_tol * np.where(sigma > 0, sigma, np.inf)):
             converged = True
             break
-        trial = ev["theta"] + step
-        current = reshear(current, trial)
-        ev_t = evaluate(trial, current)
+        trial = np.clip(ev["theta"] + step, -theta_bound, theta_bound)
+        if np.all(trial == ev["theta"]):  # pinned against the bound
+            break
+        before = current
         n_iter += 1
+        try:
+            current = reshear(current, trial)
+            ev_t = evaluate(trial, current)
+        except SimulationFailure as exc:
+            messages.append(f"trial theta = {np.round(trial, 4).tolist()} rejected: {exc}")
+            history.append((trial.copy(), math.inf))
+            current = before
+            lam, radius = lam * 10.0, 0.5 * min(radius, float(np.max(np.abs(trial - ev["theta"]))))
+            continue
         history.append((trial.copy(), ev_t["chi2"]))
         if reshear_strain > 0 or ev_t["chi2"] <= ev["chi2"]:
             ev, lam, radius = ev_t, max(lam * 0.3, 1e-9), max_step
         else:
-            lam, radius = lam * 10.0, 0.5 * min(radius, float(np.max(np.abs(step))))
+            lam, radius = lam * 10.0, 0.5 * min(radius, float(np.max(np.abs(trial - ev["theta"]))))
     a = ev["a"]
     lap = _laplace(a.T @ a, wrt)
     cov = lap["covariance"]
     err = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     for name in lap["unidentified"]:
         err[wrt.index(name)] = math.inf
+    at_bound = [w for k, w in enumerate(wrt) if abs(ev["theta"][k]) >= theta_bound * (1 - 1e-12)]
+    if at_bound:
+        converged = False
+        messages.append(f"{at_bound} on the bound |theta| = {theta_bound}: the targets pull beyond the "
+                        "trusted range (noise larger than the signal?); errors are those at the bound")
     sd = np.where(np.isfinite(err) & (err > 0), err, 1.0)
     corr = cov / sd[:, None] / sd[None, :]
     th = ev["theta"]
@@ -1319,6 +1358,7 @@ def fit_contact_parameters(
     ident = _identifiability(wrt, err, sens, sens_err, np.sqrt(rel_t**2 + (ev["se"] / ev["y"]) ** 2), weak_threshold)
     ident["rank_analysis"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
                               for k, v in lap.items() if k != "covariance"}
+    ident["at_bound"] = at_bound
     ratios = {w: float(math.exp(th[k])) for k, w in enumerate(wrt)}
     ratio_err = {w: ratios[w] * float(err[k]) for k, w in enumerate(wrt)}
     ref_dc = float(ensembles[0].params.delta_c / ensembles[0].params.hr)
@@ -1338,4 +1378,4 @@ def fit_contact_parameters(
         chi2=ev["chi2"], dof=n_pts - len(wrt), model=ev["y"], model_err=ev["se"], target=target,
         target_err=target_err, n_iter=n_iter, converged=converged, history=history, gradient_check=checks,
         budget_member_strain=budget, wall_s=time.perf_counter() - t_start, observable=observable,
-        ensembles=tuple(current))
+        ensembles=tuple(current), messages=tuple(messages))

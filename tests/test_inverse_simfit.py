@@ -223,6 +223,8 @@ def test_bad_input_errors(ensembles):
         sf.fit_contact_parameters(ensembles, [10.0, 10.0], [0.1, 0.1], wrt=("log_stress",))
     with pytest.raises(ValueError, match="theta0"):
         sf.fit_contact_parameters(ensembles, [10.0, 10.0], [0.1, 0.1], theta0=[0.0, 0.0])
+    with pytest.raises(ValueError, match="theta_bound"):
+        sf.fit_contact_parameters(ensembles, [10.0, 10.0], [0.1, 0.1], theta0=[5.0])
     with pytest.raises(ValueError, match="at least one"):
         sf.fit_contact_parameters([], [], [])
     with pytest.raises(ValueError, match="sequence of Ensemble"):
