@@ -43,10 +43,10 @@ left out of the fits.
 
 Wall time: best of up to 3 timed passes (repeated while cheap) over the
 window from the start state, each pass a sequence of jitted ``sim.advance``
-calls of --piece strain (0.01; --adaptive-piece 0.0025 for the adaptive runs,
+calls of --piece strain (0.01; --adaptive-piece 0.001 for the adaptive runs,
 whose chunking then follows the piece); compilation is done by a first call to
 a strain 1e-6 past the start and reported apart. A run stops between calls once
-it has used --budget seconds (240 s) and is reported "over budget" with the
+it has used --budget seconds (120 s) and is reported "over budget" with the
 strain it reached (not fitted). Note: ``scene.dt`` is static (closed over by
 the jitted stepper), so every step size compiles again.
 
@@ -264,6 +264,12 @@ def analyse(rows, window, g0):
         r["rel_error"] = r["error"] / abs(eta_ref)
         r["error_vs_smallest_dt"] = abs(r["eta"] - smallest["eta"]) if math.isfinite(r["eta"]) else float("nan")
         r["above_floor"] = r["error"] > 3.0 * floor
+    for scheme, key in (("implicit", "dt"), ("euler", "dt"), ("adaptive", "rtol")):
+        # Local order between neighbouring steps (convergence here is not a clean power law).
+        pts = sorted((r for r in rows if r["scheme"] == scheme and r[key] is not None and r["usable"]), key=lambda r: r[key])
+        for small, big in zip(pts[:-1], pts[1:]):
+            small["local_order"] = (math.log(big["error"] / small["error"]) / math.log(big[key] / small[key])
+                                    if small["error"] > 0 and big["error"] > 0 else float("nan"))
     orders = {}
     for scheme, key in (("implicit", "dt"), ("euler", "dt"), ("adaptive", "rtol")):
         # The reference pair is left out: its errors follow from the extrapolation (slope 1 by construction).
@@ -410,14 +416,19 @@ def report(raw, total_s):
         cross = ("no explicit pair to cross-check" if d["eta_ref_euler"] is None else
                  f"the same extrapolation of the explicit pair dt = {d['euler_dts'][0]:.3g}, {d['euler_dts'][1]:.3g} gives "
                  f"{d['eta_ref_euler']:.10g}")
+        st_ = raw.get("settings", {})
         lines += ["", f"## Deterministic error, window {raw['window']} strain from strain {d['start_strain']:.3g}", "",
+                  f"Calls of {st_.get('piece')} strain ({st_.get('adaptive_piece')} for the adaptive runs); wall budget "
+                  f"{st_.get('budget_s')} s per run, checked between calls.", "",
                   f"Reference eta_ref = {d['eta_ref']:.10g}: first-order Richardson extrapolation of the implicit pair "
                   f"dt = {d['ref_dts'][0]:.4g}, {d['ref_dts'][1]:.4g} (the smallest-dt run alone, {d['eta_smallest_dt']:.10g}, "
                   f"is off by {d['ref_correction']:.2e}, more than the explicit runs' errors); {cross}. Floor (uncertainty "
                   f"of the reference) = {d['ref_floor']:.2e}; errors below 3 x floor are marked '(floor)' and not fitted; "
                   "the reference pair is not fitted either (slope 1 by construction).", "",
-                  "| scheme | dt or rtol | steps | rejected | wall (s) | compile (s) | eta_window | abs error | rel error | min gap/hr | max CG it | stable, complete |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "'local order': log-log slope between this row and the next larger step of the same scheme. "
+                  "'finite' is cs.finite: NaN/inf anywhere, or (adaptive) diffrax giving up (its step cap per chunk).", "",
+                  "| scheme | dt or rtol | steps | rejected | wall (s) | compile (s) | eta_window | abs error | rel error | local order | min gap/hr | max CG it | finite, complete |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in det_rows:
             v = r["rtol"] if r["scheme"] == "adaptive" else r["dt"]
             if not r["complete"]:
@@ -425,9 +436,11 @@ def report(raw, total_s):
             else:
                 err = fmt(r["error"], ".2e") + ("" if r["above_floor"] or r["unstable"] else " (floor)")
                 err += " (ref pair)" if r["is_reference"] else ""
-            stable = ("UNSTABLE" if r["unstable"] else "yes") + ("" if r["complete"] else f", over budget at strain {r['reached']:.4g}")
+            stable = ("yes" if r["finite"] else "NO") + ("" if r["min_gap_over_hr"] >= GAP_FLOOR else ", GAP < 0.2 hr") + (
+                "" if r["complete"] else f"; over budget, reached strain {r['reached']:.4g}")
             lines.append(f"| {r['scheme']} | {fmt(v, '.4g')} | {r['steps']} | {r['rejected']} | {r['wall_s']:.3g} | {r['compile_s']:.3g} | "
-                         f"{fmt(r['eta'], '.8g')} | {err} | {fmt(r['rel_error'], '.1e')} | {r['min_gap_over_hr']:.3f} | {r['cg_iterations_max']} | "
+                         f"{fmt(r['eta'], '.8g')} | {err} | {fmt(r['rel_error'], '.1e') if r['complete'] else '-'} | {fmt(r.get('local_order'), '.2f') if 'local_order' in r else '-'} | "
+                         f"{r['min_gap_over_hr']:.3f} | {r['cg_iterations_max']} | "
                          f"{stable} |")
         lines += ["", "Observed convergence orders (log-log slopes over the usable points above the floor):", "",
                   "| scheme | order | against | points | slope of error vs wall time |", "|---|---|---|---|---|"]
@@ -464,8 +477,8 @@ def main():
     ap.add_argument("--stat-strain", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--piece", type=float, default=0.01, help="strain per jitted call inside a window")
-    ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 240, full 1800)")
-    ap.add_argument("--adaptive-piece", type=float, default=0.0025, help="strain per call for the adaptive runs")
+    ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 120, full 1800)")
+    ap.add_argument("--adaptive-piece", type=float, default=0.001, help="strain per call for the adaptive runs")
     ap.add_argument("--from-json", default=None, help="redo the analysis, tables and plot from a results json "
                     "(also results/error_vs_runtime.partial.json, written after every run)")
     args = ap.parse_args()
@@ -483,13 +496,14 @@ def main():
     implicit_dts = [2e-3 * 2.0**-k for k in range(10 if full else 8)]
     euler_dts = [1e-4, 4e-5, 2e-5, 1e-5] + ([5e-6, 2.5e-6] if full else [])
     rtols = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6] + ([1e-7] if full else [])
-    budget = args.budget or (1800.0 if full else 240.0)
+    budget = args.budget or (1800.0 if full else 120.0)
 
     base = Scene(phi=args.phi, n_particles=n, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=args.seed)
     print(base.describe(), flush=True)
     t_all = time.perf_counter()
     start, pre = presheared_state(base, args.preshear)
-    raw = dict(scene=base.to_dict(), preshear=pre, window=window, start_strain=float(start.strain), deterministic=[],
+    raw = dict(scene=base.to_dict(), preshear=pre, window=window, start_strain=float(start.strain),
+               settings=dict(piece=args.piece, adaptive_piece=args.adaptive_piece, budget_s=budget), deterministic=[],
                statistical=[], statistical_info={}, timings={})
     partial = os.path.join(RESULTS, "error_vs_runtime.partial.json")
 
