@@ -47,7 +47,8 @@ calls of --piece strain (0.01; --adaptive-piece 0.001 for the adaptive runs,
 whose chunking then follows the piece); compilation is done by a first call to
 a strain 1e-6 past the start and reported apart. A run stops between calls once
 it has used --budget seconds (120 s) and is reported "over budget" with the
-strain it reached (not fitted). Note: ``scene.dt`` is static (closed over by
+strain it reached (not fitted); one call cannot be interrupted, so a run at a
+tight tolerance can overshoot the budget by the length of its last call. Note: ``scene.dt`` is static (closed over by
 the jitted stepper), so every step size compiles again.
 
 Outputs: results/error_vs_runtime.{json,md} and results/error_vs_runtime.png
@@ -310,8 +311,7 @@ def statistical(base, start, total, discard, windows_wanted, chunk=0.01):
     wall_per_strain = wall_s.sum() / (eta_s.size * chunk)
     steady = eta_s.size * chunk
     rows = []
-    for w in windows_wanted:
-        n = int(round(w / chunk))
+    for n in sorted({int(round(w / chunk)) for w in windows_wanted}):
         if n < 2 or n > eta_s.size:
             continue
         ba = block_average(eta_s[:n])
@@ -460,10 +460,11 @@ def report(raw, total_s):
                          f"{fmt(r['window_spread'])} | {r['n_windows']} |")
     lines += ["", f"Total {total_s:.0f} s of benchmark; peak RSS {peak_rss_mb():.0f} MiB."]
     os.makedirs(RESULTS, exist_ok=True)
-    png = os.path.join(RESULTS, "error_vs_runtime.png")
+    png = os.path.join(RESULTS, raw.get("name", "error_vs_runtime") + ".png")
     plot(det_rows, det_info, stat_rows, stat_info, png)
     payload = dict(raw, deterministic_info=det_info, total_s=total_s, plot=os.path.relpath(png, RESULTS))
-    write("error_vs_runtime", payload, "\n".join(lines) + "\n\n![error vs runtime](error_vs_runtime.png)")
+    name = raw.get("name", "error_vs_runtime")
+    write(name, payload, "\n".join(lines) + f"\n\n![error vs runtime]({name}.png)")
 
 
 def main():
@@ -478,6 +479,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--piece", type=float, default=0.01, help="strain per jitted call inside a window")
     ap.add_argument("--budget", type=float, default=None, help="wall seconds per run before it is cut (default 120, full 1800)")
+    ap.add_argument("--name", default="error_vs_runtime", help="results file name (results/<name>.json/.md/.png)")
     ap.add_argument("--adaptive-piece", type=float, default=0.001, help="strain per call for the adaptive runs")
     ap.add_argument("--from-json", default=None, help="redo the analysis, tables and plot from a results json "
                     "(also results/error_vs_runtime.partial.json, written after every run)")
@@ -503,9 +505,9 @@ def main():
     t_all = time.perf_counter()
     start, pre = presheared_state(base, args.preshear)
     raw = dict(scene=base.to_dict(), preshear=pre, window=window, start_strain=float(start.strain),
-               settings=dict(piece=args.piece, adaptive_piece=args.adaptive_piece, budget_s=budget), deterministic=[],
+               settings=dict(piece=args.piece, adaptive_piece=args.adaptive_piece, budget_s=budget), name=args.name, deterministic=[],
                statistical=[], statistical_info={}, timings={})
-    partial = os.path.join(RESULTS, "error_vs_runtime.partial.json")
+    partial = os.path.join(RESULTS, args.name + ".partial.json")
 
     def checkpoint(rows=None):
         import json

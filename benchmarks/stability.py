@@ -37,12 +37,13 @@ physics is exactly that of the case's scene); this saves a compilation per case.
 
 Outputs: results/stability.{json,md}.
 
-Usage: python benchmarks/stability.py [--full] [--only NAME ...] [--budget 300]
+Usage: python benchmarks/stability.py [--full] [--only NAME ...] [--budget 300] [--resume]
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import time
@@ -55,7 +56,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _common import advance_to, block, peak_rss_mb, write  # noqa: E402
+from _common import RESULTS, advance_to, block, peak_rss_mb, write  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import FRICTION_LAWS, Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
@@ -105,14 +106,15 @@ class Sims:
     hits it has not reached its strain, which the suite reports as a step-size
     collapse instead of waiting for it."""
 
-    def __init__(self, max_steps):
+    def __init__(self, max_steps, **sim_kw):
         self._sims = {}
         self.max_steps = max_steps
+        self.sim_kw = sim_kw  # further make_simulation options (step-size bounds)
 
     def get(self, scene):
         key = structural_key(scene)
         if key not in self._sims:
-            self._sims[key] = make_simulation(key, max_steps=self.max_steps)
+            self._sims[key] = make_simulation(key, max_steps=self.max_steps, **self.sim_kw)
         sim = self._sims[key]
         own = make_simulation(scene).params  # the case's exact parameters
         if jax.tree_util.tree_structure(own) != jax.tree_util.tree_structure(sim.params):
@@ -187,7 +189,9 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
         if not conv:
             rec["problems"].append(f"CG not converged (max residual {res_max:.2e}, max iterations {it_max})")
         # Forward-mode derivative of the window-averaged eta with respect to Lc.
-        if finite:
+        if rec.get("step_collapse"):
+            rec["problems"].append("derivative not computed (step-size collapse)")
+        elif finite:
             end = reached + jvp_window
             if jvp_dt is not None:  # a fixed step: the step sequence no longer depends on Lc
                 sim, p = sims.get(scene.replace(dt=jvp_dt))
@@ -211,7 +215,7 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
                        jvp_fd_rel_diff=abs(dlog - fd) / max(abs(fd), abs(dlog), 1e-300))
             if not math.isfinite(dlog):
                 rec["problems"].append("forward-mode derivative d eta/d Lc is not finite")
-        failed = (not finite) or gmin < GAP_FLOOR or (not conv) or (finite and not rec.get("jvp_finite", False))
+        failed = (not finite) or gmin < GAP_FLOOR or (not conv) or (finite and not rec.get("jvp_finite", False) and not rec.get("step_collapse"))
         failed |= rec.get("step_collapse", False)
         if failed:
             rec["status"] = "FAIL"
@@ -248,13 +252,17 @@ def main():
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--strain", type=float, default=None)
     ap.add_argument("--chunk", type=float, default=0.01)
-    ap.add_argument("--max-steps", type=int, default=20_000, help="steps per chunk before a step-size collapse is declared")
+    ap.add_argument("--max-steps", type=int, default=5_000, help="steps per chunk before a step-size collapse is declared")
+    ap.add_argument("--resume", action="store_true", help="keep the cases already in results/<name>.json (same settings), run the rest")
     ap.add_argument("--jvp-window", type=float, default=None)
     ap.add_argument("--budget", type=float, default=None, help="wall seconds per case run (default 300, full 3000)")
     ap.add_argument("--only", nargs="+", default=None, help="run only the cases whose name contains one of these")
     ap.add_argument("--jvp-dt", type=float, default=None,
                     help="fixed step (strain) for the derivative window (default: the automatic step)")
     ap.add_argument("--name", default="stability", help="results file name (results/<name>.json/.md)")
+    ap.add_argument("--compression-fraction", type=float, default=None,
+                    help="make_simulation(compression_fraction=...): the implicit step's contact-compression bound")
+    ap.add_argument("--gap-fraction", type=float, default=None, help="make_simulation(gap_fraction=...)")
     args = ap.parse_args()
     n = args.n or (100 if args.full else 40)
     strain = args.strain or (1.0 if args.full else 0.3)
@@ -263,19 +271,35 @@ def main():
     todo = cases(n)
     if args.only:
         todo = [c for c in todo if any(s in c[0] for s in args.only)]
-    sims = Sims(args.max_steps)
+    sim_kw = {k: v for k, v in (("compression_fraction", args.compression_fraction), ("gap_fraction", args.gap_fraction))
+              if v is not None}
+    sims = Sims(args.max_steps, **sim_kw)
     t0 = time.perf_counter()
-    recs = []
+    recs, done = [], {}
+    settings = dict(n=n, strain=strain, chunk=args.chunk, jvp_window=jvp_window, jvp_dt=args.jvp_dt, sim_kw=sim_kw)
+    path = os.path.join(RESULTS, args.name + ".json")
+    if args.resume and os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if all(old.get(k, {} if k == "sim_kw" else None) == v for k, v in settings.items()):
+            done = {r["name"]: r for r in old["cases"]}
+            t0 -= old.get("total_s", 0.0)
+        else:
+            print(f"--resume: {path} has other settings; starting afresh", flush=True)
     for name, cat, kw in todo:
+        if name in done:
+            recs.append(done[name])
+            continue
         recs.append(run_case(sims, name, cat, kw, strain, args.chunk, jvp_window, budget, args.jvp_dt))
         # Written after every case: a killed suite keeps what it measured.
-        emit(args, recs, len(todo), n, strain, jvp_window, budget, time.perf_counter() - t0)
+        emit(args, recs, len(todo), n, strain, jvp_window, budget, time.perf_counter() - t0, sim_kw)
 
 
-def emit(args, recs, n_todo, n, strain, jvp_window, budget, total):
+def emit(args, recs, n_todo, n, strain, jvp_window, budget, total, sim_kw):
     head = (f"N = {n}, strain {strain} from a fresh random packing (chunks of {args.chunk}), implicit integrator with "
             f"its automatic step; derivative window {jvp_window} strain "
-            f"({'automatic step' if args.jvp_dt is None else f'fixed dt = {args.jvp_dt:g}'}). Wall times on 2 shared cores (load average "
+            f"({'automatic step' if args.jvp_dt is None else f'fixed dt = {args.jvp_dt:g}'})"
+            f"{'; make_simulation options ' + str(sim_kw) if sim_kw else ''}. Wall times on 2 shared cores (load average "
             f"{os.getloadavg()[0]:.1f} at the end): noisy. 'first chunk' includes compilation when the case opened a new "
             "compiled group. Pass: finite, min gap >= 0.2 hr, CG converged, finite derivative, no step-size collapse.")
     lines = [head, "", "| case | kind | status | strain | steps | min gap/hr | max CG it | CG conv | finite | wall (s) | first chunk (s) "
@@ -293,7 +317,7 @@ def emit(args, recs, n_todo, n, strain, jvp_window, budget, total):
     lines += ["", f"{len(recs)} cases{done}: {len(recs) - n_fail - n_inc} ok, {n_fail} FAIL, {n_inc} INCOMPLETE; "
               f"total {total:.0f} s, peak RSS {peak_rss_mb():.0f} MiB."]
     write(args.name, dict(n=n, strain=strain, chunk=args.chunk, jvp_window=jvp_window, jvp_dt=args.jvp_dt, budget_s=budget,
-                          max_steps=args.max_steps, cases=recs, complete=len(recs) == n_todo, total_s=total,
+                          max_steps=args.max_steps, sim_kw=sim_kw, cases=recs, complete=len(recs) == n_todo, total_s=total,
                           load_average=os.getloadavg()), "\n".join(lines))
 
 

@@ -8,7 +8,7 @@ integrator with its automatic step. Term sets (Scene flags):
   -contact  lubrication only
   -lub      contact + friction with Stokes drag only (no pair resistance)
   -lub -friction, drag only (no lubrication, no contact)
-  +far_field  all + ``far_field=True``: checked first; "not available" if the
+  +far_field  all + ``far_field=True`` (FCM far field): "not available" if the
               Scene or make_simulation refuses it, or if the flag changes nothing
               (velocities identical to far_field=False at the same state).
 
@@ -17,14 +17,15 @@ strain 1 (where the Lees-Edwards offset is back to 0, so the positions are a
 valid start at zero strain), springs reset. Measured per set:
 
 * ms per velocity solve (``sim.evaluate``, jitted, at that common
-  configuration, best of 5): the cost of the terms on one configuration;
-* ms per step and steps per strain over --window strain after a warm-up of
-  0.01 strain (which also compiles): the automatic step depends on the terms
-  (contacts bound it), so the strain per second is what a user gets.
+  configuration, best of 10): the cost of the terms on one configuration;
+* ms per step and steps per strain over --window strain (0.2; --ff-window
+  0.05 for the far field) after a warm-up of 0.01 strain (which also
+  compiles): the automatic step depends on the terms (contacts and closing
+  gaps bound it), so the strain per second is what a user gets.
 
 Outputs: results/term_cost.{json,md}. The machine is shared: timings are noisy.
 
-Usage: python benchmarks/term_cost.py [--n 150] [--window 0.05]
+Usage: python benchmarks/term_cost.py [--n 150] [--window 0.2]
 """
 from __future__ import annotations
 
@@ -86,7 +87,7 @@ def measure(scene, x, window, warmup=0.01):
     st = sim.init(np.mod(x / scene.box_length, 1.0))
     ev_fn = lambda: sim.evaluate(st, sim.params)  # noqa: E731
     block(ev_fn())  # compile
-    solve_s = best_of(ev_fn)
+    solve_s = best_of(ev_fn, 10)
     ev = ev_fn()
     t0 = time.perf_counter()
     _, st, cs = advance_to(sim, st, sim.params, warmup)
@@ -109,7 +110,7 @@ def measure(scene, x, window, warmup=0.01):
         finite=bool(cs.finite),
         contacts=int(ev.info["n_contacts"]),
         eta=float(cs.mean["eta"]),
-        pair_slots=int(st.nbrs.idx.shape[1]),
+        neighbour_idx_shape=list(st2.nbrs.idx.shape),
     )
 
 
@@ -117,8 +118,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=150)
     ap.add_argument("--phi", type=float, default=0.45)
-    ap.add_argument("--window", type=float, default=0.05)
+    ap.add_argument("--window", type=float, default=0.2)
     ap.add_argument("--preshear", type=float, default=1.0)
+    ap.add_argument("--ff-window", type=float, default=0.05, help="timed window of the far-field set (its steps cost seconds)")
     args = ap.parse_args()
     base = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0)
     print(base.describe(), flush=True)
@@ -144,7 +146,7 @@ def main():
             ff.update(available=False, note="not available: Scene(far_field=True) is accepted but make_simulation "
                       "ignores it (velocities identical to far_field=False at the same state)")
         else:
-            ev, r = measure(scene_ff, x, args.window)
+            ev, r = measure(scene_ff, x, args.ff_window)
             ff.update(available=True, velocity_change_vs_all=diff, **r)
     except Exception as err:  # noqa: BLE001 - recorded, not hidden
         ff.update(available=False, note=f"not available: {type(err).__name__}: {err}".split("\n")[0][:300])

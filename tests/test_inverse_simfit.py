@@ -65,13 +65,14 @@ def test_round_trip_recovers_lc_within_its_error(ensembles):
         sf.window_response(e, sf.params_at(e.params, ("log_lc",), theta_true), WINDOW, relax=RELAX,
                            wrt=(), observables=("eta",)).value[0]
         for e in ensembles])
+    # step_tol far below the statistical sigma: iterate until the protocol itself is inverted.
     fit = sf.fit_contact_parameters(ensembles, target, 0.02 * target, wrt=("log_lc",),
-                                    window=WINDOW, relax=RELAX, max_iter=6)
+                                    window=WINDOW, relax=RELAX, max_iter=6, step_tol=1e-3)
     assert fit.converged
     err = abs(fit.theta[0] - theta_true[0])
     assert err < fit.stderr[0], (fit.theta, fit.stderr)
-    assert err < 0.02, fit.summary()
-    assert abs(fit.lc_ratio - 1.5) < 0.03
+    assert err < 2e-3, fit.summary()
+    assert abs(fit.lc_ratio - 1.5) < 3e-3
     # Each gradient used is checked against central differences (CRN) at the optimum.
     assert fit.gradient_check is not None
     assert max(c.max_rel_error for c in fit.gradient_check) < 1e-4
