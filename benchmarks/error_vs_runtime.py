@@ -458,7 +458,7 @@ def report(raw, total_s):
         for r in stat_rows:
             lines.append(f"| {r['window']:.3g} | {r['wall_s']:.3g} | {r['block_stderr']:.3g} | {fmt(r['block_converged'])} | "
                          f"{fmt(r['window_spread'])} | {r['n_windows']} |")
-    lines += ["", f"Total {total_s:.0f} s of benchmark; peak RSS {peak_rss_mb():.0f} MiB."]
+    lines += ["", f"Total {total_s:.0f} s of benchmark; peak RSS {raw.get('peak_rss_MiB', peak_rss_mb()):.0f} MiB."]
     os.makedirs(RESULTS, exist_ok=True)
     png = os.path.join(RESULTS, raw.get("name", "error_vs_runtime") + ".png")
     plot(det_rows, det_info, stat_rows, stat_info, png)
@@ -533,6 +533,7 @@ def main():
         raw.update(statistical=rows, statistical_info=info, statistical_series_eta=[float(v) for v in series])
         raw["timings"]["statistical_s"] = time.perf_counter() - t0
     raw["load_average"] = os.getloadavg()
+    raw["peak_rss_MiB"] = peak_rss_mb()  # of the measuring run (a --from-json report keeps it)
     report(raw, time.perf_counter() - t_all)
     if os.path.exists(partial):
         os.remove(partial)

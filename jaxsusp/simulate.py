@@ -201,11 +201,14 @@ def make_simulation(
         automatic step (euler without a fixed dt).
       compression_fraction: implicit step: largest compression of a contact per
         step, in units of max(delta, delta_c); None (default) = no such bound.
-        The linearised springs are stable at any step and the room-to-the-wall
-        bound keeps gaps above 0.2 hr; measured on phi = 0.45, Gamma = 1 the
-        automatic step (~2e-3 strain) gives eta within 0.5 % of a dt = 1e-5
-        reference over a 0.05-strain window, and the error is first order in
-        dt (benchmarks/error_vs_runtime.py).
+        The linearised springs are stable at any step; the room-to-the-wall
+        bound usually keeps gaps above 0.2 hr but NOT always: at Gamma = 1e3,
+        phi = 0.56 and (Brizmer) Gamma = 1e-3 pairs are driven through the
+        wall (benchmarks/results/stability.md); compression_fraction = 0.3
+        fixes two of those cases. On phi = 0.45, Gamma = 1 the automatic step
+        (~2e-3 strain) gives eta within 0.08 % of the reference over a
+        0.05-strain window; the error is irregular above dt ~ 1e-4 and first
+        order only below (benchmarks/results/error_vs_runtime.md).
       max_strain_step: largest strain increment of one step (automatic steps).
       gap_fraction: largest fraction of its room to the wall (gap - 0.2 hr)
         that a closing pair may use in one step (automatic steps).
