@@ -92,12 +92,7 @@ def contact_forces(geom, y, params, friction: bool = True) -> ContactForces:
 
 def particle_forces(geom, cf: ContactForces, n_particles: int):
     """Per-particle contact force and torque, (N, 6) = (F, T)."""
-    f_i = -cf.fn[:, None] * geom.n + cf.ft
-    t_i = geom.a_i[:, None] * jnp.cross(geom.n, cf.ft)
-    t_j = geom.a_j[:, None] * jnp.cross(geom.n, cf.ft)
-    out = jnp.zeros((n_particles, 6), f_i.dtype)
-    out = out.at[geom.i].add(jnp.concatenate([f_i, t_i], 1))
-    return out.at[geom.j].add(jnp.concatenate([-f_i, t_j], 1))
+    return pair_to_particles(geom, -cf.fn[:, None] * geom.n + cf.ft, n_particles)
 
 
 def contact_velocity(geom, V, gammadot):

@@ -290,7 +290,8 @@ def make_simulation(
             apply = lambda v: hydro.apply(nf, v)
             affine = jnp.zeros((n, 6))
         precond = _solve.block_jacobi(blocks)
-        f_e = hydro.shear_forcing(nf) + affine
+        f_shear = hydro.shear_forcing(nf)
+        f_e = f_shear + affine
 
         def solve(b, x0):
             if not lub and not implicit:
@@ -403,7 +404,7 @@ def make_simulation(
         # Force/torque balance F_h + F_c of the solved velocities, relative.
         # Relative to the force scale of the problem (drag, shear forcing, contacts):
         # F_h alone is ~0 without contacts.
-        rv, fe_v = hydro.apply(nf, v), gammadot * hydro.shear_forcing(nf)
+        rv, fe_v = hydro.apply(nf, v), gammadot * f_shear
         scale = jnp.sqrt(jnp.sum(rv**2) + jnp.sum(fe_v**2) + jnp.sum(f_c_eff**2))
         bal = jnp.sqrt(jnp.sum((fe_v - rv + f_c_eff) ** 2)) / jnp.maximum(scale, 1e-300)
         real = geom.i != geom.j
