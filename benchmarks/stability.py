@@ -62,6 +62,7 @@ from jaxsusp.scene import FRICTION_LAWS, Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
 
 GAP_FLOOR = 0.2
+JAMMED_Z = 4.0
 _CANONICAL_LAW = {"constant": ("constant", 1.0), "brizmer": ("brizmer", 0.27, 0.35)}
 assert set(_CANONICAL_LAW) == set(FRICTION_LAWS)
 
@@ -132,6 +133,7 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
         x, _ = random_packing(scene)
         st = sim.init(x / scene.box_length)
         finite, conv, gmin, it_max, res_max, steps, rej = True, True, math.inf, 0, 0.0, 0, 0
+        direct, z_last = 0, 0.0
         etas, weights, rates = [], [], []
         wall, compile_s, reached, target = 0.0, None, 0.0, 0.0
         first = True
@@ -153,6 +155,8 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
             res_max = max(res_max, float(cs.max_residual))
             steps += int(cs.steps)
             rej += int(cs.rejected)
+            direct += int(cs.direct_solves)
+            z_last = float(cs.mean["contact_number"])
             etas.append(float(cs.mean["eta"]))
             weights.append(float(st_new.strain) - float(st.strain))
             rates.append(float(cs.mean["reduced_shear_rate"]))
@@ -171,7 +175,8 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
         w = np.asarray(weights)
         rec.update(
             strain_target=strain, strain_reached=reached, finite=finite, cg_converged=conv, cg_iterations_max=it_max,
-            cg_residual_max=res_max, min_gap_over_hr=gmin, steps=steps, rejected=rej, wall_s=wall,
+            cg_residual_max=res_max, min_gap_over_hr=gmin, steps=steps, rejected=rej, direct_solves=direct, wall_s=wall,
+            contact_number_last=z_last,
             first_chunk_s=compile_s,
             eta_mean=float(np.sum(np.asarray(etas) * w) / max(w.sum(), 1e-300)) if etas else float("nan"),
             reduced_shear_rate_mean=float(np.sum(np.asarray(rates) * w) / max(w.sum(), 1e-300)) if rates else float("nan"),
@@ -183,6 +188,12 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
             pass
         elif wall > budget and reached < strain - 1e-9:
             rec["problems"].append(f"wall budget {budget:.0f} s spent at strain {reached:.4g} of {strain}")
+        # A rigid spanning contact network under rate control: the stress diverges
+        # (physics, not a numerical failure), and the loads outgrow the wall.
+        if etas and z_last >= JAMMED_Z and max(etas) > 100 * etas[0]:
+            rec["problems"].append(f"jammed: contact number {z_last:.2f} >= {JAMMED_Z} (frictional isostatic) and eta rose "
+                                   f"from {etas[0]:.3g} to {max(etas):.3g}")
+            rec["jammed"] = True
         if gmin < GAP_FLOOR:
             rec["problems"].append(f"min gap {gmin:.3g} hr < {GAP_FLOOR} hr (first in the chunk ending at strain "
                                    f"{rec['first_bad_gap_strain']:.3g})")
@@ -301,16 +312,24 @@ def emit(args, recs, n_todo, n, strain, jvp_window, budget, total, sim_kw):
             f"({'automatic step' if args.jvp_dt is None else f'fixed dt = {args.jvp_dt:g}'})"
             f"{'; make_simulation options ' + str(sim_kw) if sim_kw else ''}. Wall times on 2 shared cores (load average "
             f"{os.getloadavg()[0]:.1f} at the end): noisy. 'first chunk' includes compilation when the case opened a new "
-            "compiled group. Pass: finite, min gap >= 0.2 hr, CG converged, finite derivative, no step-size collapse.")
+            "compiled group. Pass: finite, min gap >= 0.2 hr, CG converged, finite derivative, no step-size collapse. "
+            "'rejected': implicit steps solved again shorter (the solved velocities closed a pair by more than 3/4 of its "
+            "room to the wall); 'direct solves': CG did not converge and dense Cholesky solved the step. 'jvp vs FD': "
+            "|jvp - FD| / max(|jvp|, |FD|) over the derivative window, FD central with h = 1e-3 in ln Lc: contacts "
+            "opening, closing or switching stick/slip inside the window make the window average non-smooth in Lc, "
+            "which FD sees and the jvp (the derivative along the realised event sequence) does not, so a "
+            "disagreement is not by itself an error; it is shown, not judged.")
     lines = [head, "", "| case | kind | status | strain | steps | min gap/hr | max CG it | CG conv | finite | wall (s) | first chunk (s) "
-             "| eta | Gamma mean | d eta/d ln Lc (jvp) | (FD) | what happened |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| rejected | direct solves | Z end | eta | Gamma mean | d eta/d ln Lc (jvp) | (FD) | jvp vs FD | what happened |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in recs:
         lines.append(" | ".join([
             f"| {r['name']}", r["category"], f"**{r['status']}**" if r["status"] != "ok" else "ok", g(r, "strain_reached"),
             g(r, "steps"), g(r, "min_gap_over_hr"), g(r, "cg_iterations_max"), g(r, "cg_converged"), g(r, "finite"),
-            g(r, "wall_s"), g(r, "first_chunk_s"), g(r, "eta_mean", ".4g"), g(r, "reduced_shear_rate_mean"),
-            g(r, "deta_dlnLc", ".4g"), g(r, "deta_dlnLc_fd", ".4g"), "; ".join(r["problems"]) or "-"]) + " |")
+            g(r, "wall_s"), g(r, "first_chunk_s"), g(r, "rejected"), g(r, "direct_solves"), g(r, "contact_number_last", ".2f"),
+            g(r, "eta_mean", ".4g"), g(r, "reduced_shear_rate_mean"),
+            g(r, "deta_dlnLc", ".4g"), g(r, "deta_dlnLc_fd", ".4g"), g(r, "jvp_fd_rel_diff", ".2g"),
+            "; ".join(r["problems"]) or "-"]) + " |")
     n_fail = sum(r["status"] == "FAIL" for r in recs)
     n_inc = sum(r["status"] == "INCOMPLETE" for r in recs)
     done = "" if len(recs) == n_todo else f" (PARTIAL: {len(recs)} of {n_todo} cases run so far)"

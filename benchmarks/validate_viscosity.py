@@ -8,11 +8,11 @@ lubrication-plus-contact models:
   Mari, Seto, Morris & Denn 2014 (J. Rheol. 58, 1693): phi_m ~ 0.66 (mu = 0),
   ~ 0.58 (mu = 1) (shared/reference/README.md: "as recalled");
 and with the paper's closure (Table 3, which includes the far field):
-  phi_m(0) = 0.700, phi_m(1) = 0.592.
+  phi_m(0) = 0.700, phi_m(1) = 0.566 (closure.phi_m).
 
 Usage: python benchmarks/validate_viscosity.py [--n 100] [--strain 5] [--phi 0.40 0.45 0.50]
-Writes results/validate_viscosity.{json,md}. Hours on 2 cores at the default
-size; --quick (N = 40, strain 1) only checks that it runs.
+Writes results/validate_viscosity.{json,md}. About 90 s on 2 cores at the default
+size (2026-12-15); --quick (N = 40, strain 1) only checks that it runs.
 """
 import argparse
 

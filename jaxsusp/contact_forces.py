@@ -176,20 +176,22 @@ def pair_to_particles(geom, f_i, n_particles: int):
     return out.at[geom.j].add(jnp.concatenate([-f_i, t_j], 1))
 
 
-def stiffness_diagonal_blocks(geom, k: ContactStiffness, n_particles: int):
-    """Per-particle 6x6 diagonal blocks of J^T k J (preconditioner), (N, 6, 6)."""
+def stiffness_pair_blocks(geom, k: ContactStiffness):
+    """Pair blocks of J^T k J on (V_i, V_j), (P, 12, 12): the implicit step's spring
+    term as a resistance (symmetric positive semi-definite), so that it joins the
+    lubrication blocks in one matrix-vector product.
+
+    J_n = [n, 0, -n, 0] (d delta/dt); J_t = P_t [I, -a_i [n]x, -I, -a_j [n]x]
+    (tangential velocity of the contact points, contact_velocity).
+    """
     n = geom.n
     eye = jnp.eye(3)
     p_t = eye - n[:, :, None] * n[:, None, :]
-    nx = jnp.cross(n[:, None, :], eye[None, :, :])  # [n]_x: rows n x e_k -> transpose below
-
-    def block(a, sign):
-        # u_t = P_t (U_i - U_j + a_i Omega_i x n + a_j Omega_j x n): the Jacobian
-        # on particle i is P_t [I, -a_i [n]_x], on j P_t [-I, -a_j [n]_x].
-        skew = -a[:, None, None] * jnp.swapaxes(nx, 1, 2)
-        jt = jnp.concatenate([sign * p_t, jnp.einsum("pab,pbc->pac", p_t, skew)], axis=2)  # (P, 3, 6)
-        jn = jnp.concatenate([n, jnp.zeros_like(n)], axis=1)  # (P, 6)
-        return k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :] + k.kt[:, None, None] * jnp.einsum("pka,pkb->pab", jt, jt)
-
-    out = jnp.zeros((n_particles, 6, 6), n.dtype)
-    return out.at[geom.i].add(block(geom.a_i, 1.0)).at[geom.j].add(block(geom.a_j, -1.0))
+    # [n]x with [n]x w = n x w.
+    nx = jnp.swapaxes(jnp.cross(n[:, None, :], eye[None, :, :]), 1, 2)
+    rot_i = -geom.a_i[:, None, None] * nx
+    rot_j = -geom.a_j[:, None, None] * nx
+    jt = jnp.concatenate([p_t, rot_i, -p_t, rot_j], axis=2)  # (P, 3, 12)
+    z = jnp.zeros_like(n)
+    jn = jnp.concatenate([n, z, -n, z], axis=1)  # (P, 12)
+    return k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :] + k.kt[:, None, None] * jnp.einsum("pka,pkb->pab", jt, jt)

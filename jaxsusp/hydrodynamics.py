@@ -58,6 +58,7 @@ class NearFieldModel:
     assemble: Callable
     apply: Callable
     diagonal_blocks: Callable
+    dense: Callable
     shear_forcing: Callable
     stresslets: Callable
     lubrication: bool
@@ -77,6 +78,7 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         assemble(geom) -> NearField | None
         apply(nf, V) -> R_FU V, (N, 6)
         diagonal_blocks(nf) -> (N, 6, 6) blocks for the preconditioner
+        dense(nf) -> (6N, 6N) R_FU (direct solves of small systems)
         shear_forcing(nf) -> R_FE : E_hat, (N, 6)
         stresslets(nf, V, gammadot) -> S_h, (N, 3, 3)
     """
@@ -126,6 +128,14 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
             return diag
         return diag.at[nf.i].add(nf.fu[:, :6, :6]).at[nf.j].add(nf.fu[:, 6:, 6:])
 
+    def dense(nf):
+        """R_FU as a dense (6N, 6N) matrix (direct solves of small systems)."""
+        m = jnp.diag(drag.reshape(-1))
+        if nf is None:
+            return m
+        rows = jnp.concatenate([6 * nf.i[:, None] + jnp.arange(6), 6 * nf.j[:, None] + jnp.arange(6)], 1)  # (P, 12)
+        return m.at[rows[:, :, None], rows[:, None, :]].add(nf.fu)
+
     def shear_forcing(nf):
         if nf is None:
             return jnp.zeros((n, 6), radii.dtype)
@@ -138,4 +148,4 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         sp = -jnp.einsum("pqcdl,pl->pqcd", nf.su, _gather(nf, V)) + gammadot * nf.se
         return s.at[nf.i].add(sp[:, 0]).at[nf.j].add(sp[:, 1])
 
-    return NearFieldModel(assemble, apply, diagonal_blocks, shear_forcing, stresslets, lubrication)
+    return NearFieldModel(assemble, apply, diagonal_blocks, dense, shear_forcing, stresslets, lubrication)

@@ -63,7 +63,7 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
             radial = jnp.sum(u_t * yhat, -1)
             outward = cf.sliding & (radial > 0)
             dy = u_t - jnp.where(outward, radial, 0.0)[:, None] * yhat
-            dy = jnp.where(cf.closed[:, None], dy, 0.0)
+            dy = _nb.to_slots(ev.slots, jnp.where(cf.closed[:, None], dy, 0.0), z["y"].shape[0])
         else:
             dy = jnp.zeros_like(z["y"])
         dacc = accumulate(zero_acc(), ev, jnp.abs(ev.gammadot))
@@ -95,7 +95,8 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
         # Cut the springs back to the Coulomb limit of the new configuration.
         ev1 = evaluate(new, p)
         if has_friction:
-            new = dataclasses.replace(new, y=jnp.where(ev1.contacts.closed[:, None], ev1.contacts.y, 0.0))
+            y_cut = jnp.where(ev1.contacts.closed[:, None], ev1.contacts.y, 0.0)
+            new = dataclasses.replace(new, y=_nb.to_slots(ev1.slots, y_cut, new.y.shape[0]))
         ok = sol.result == diffrax.RESULTS.successful
         steps = sol.stats["num_accepted_steps"].astype(jnp.int32)
         rejected = sol.stats["num_rejected_steps"].astype(jnp.int32)
@@ -112,6 +113,7 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
             st, k, acc, steps, rej, it, res, conv, gmin, fin = c
             st2, dacc, ns, nr, ok, ev = chunk(st, p, strain_end)
             acc = jax.tree_util.tree_map(jnp.add, acc, dacc)
+            acc["_overflow"] = acc["_overflow"] + ev.info["range_overflow"].astype(acc["_overflow"].dtype)
             fin = fin & ok & jnp.all(jnp.isfinite(st2.u)) & jnp.isfinite(ev.obs["eta"])
             return (
                 st2,
@@ -129,7 +131,9 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
         zi = jnp.zeros((), jnp.int32)
         init = (state, zi, zero_acc(), zi, zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
         st, k, acc, steps, rej, it, res, conv, gmin, fin = jax.lax.while_loop(cond, body, init)
-        overflow = st.nbrs.did_buffer_overflow != 0
-        return st, ChunkStats(averages(acc), steps, rej, it, res, conv, gmin, overflow, fin)
+        overflow = (st.nbrs.did_buffer_overflow != 0) | (acc["_overflow"] > 0)
+        # Stage evaluations are integrated, not counted: 1 if any solve went direct.
+        direct = (acc["_direct"] > 0).astype(jnp.int32)
+        return st, ChunkStats(averages(acc), steps, rej, it, res, conv, gmin, overflow, fin, direct)
 
     return advance

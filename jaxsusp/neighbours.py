@@ -55,6 +55,8 @@ __all__ = [
     "neighbour_fns",
     "list_errors",
     "remap_pair_data",
+    "pairs_in_range",
+    "to_slots",
 ]
 
 
@@ -270,3 +272,35 @@ def remap_pair_data(old_idx, new_idx, data, n_particles):
     picked = data[order[pos]]
     shape = (-1,) + (1,) * (data.ndim - 1)
     return jnp.where(found.reshape(shape), picked, jnp.zeros_like(picked))
+
+
+def pairs_in_range(geom: PairGeometry, capacity: int):
+    """Pack the pairs within range (``geom.mask``) into ``capacity`` slots.
+
+    Most listed pairs are beyond the lubrication/contact range (the list carries
+    the skin and the tilt allowance: ~20 % are in range at phi = 0.45); every
+    per-pair resistance block, contact force and CG matrix-vector product works
+    on the packed pairs only. ``capacity`` is static; more pairs in range than
+    that is reported as overflow (the caller reallocates, as for the list).
+
+    Args:
+      geom: (P,) pair geometry of the listed pairs.
+      capacity: K, number of packed slots (static).
+    Returns:
+      (packed, slots, overflow): the (K,) geometry (padding: mask False),
+      slots (K,) int32 indices of the packed pairs in the list (padding = P),
+      overflow () bool.
+    """
+    p_cap = geom.mask.shape[0]
+    count = jnp.sum(geom.mask)
+    slots = jnp.nonzero(geom.mask, size=capacity, fill_value=p_cap)[0].astype(jnp.int32)
+    valid = slots < p_cap
+    safe = jnp.minimum(slots, p_cap - 1)
+    packed = jax.tree_util.tree_map(lambda a: a[safe], geom)
+    return packed._replace(mask=packed.mask & valid), slots, count > capacity
+
+
+def to_slots(slots, data, p_cap: int):
+    """Scatter packed per-pair data (K, ...) back onto the P list slots (zeros elsewhere)."""
+    out = jnp.zeros((p_cap,) + data.shape[1:], data.dtype)
+    return out.at[slots].set(data, mode="drop")

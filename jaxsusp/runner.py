@@ -45,7 +45,7 @@ SUMMARY_KEYS = (
     "reduced_stress",
 )
 
-_DIAGNOSTICS = ("steps", "rejected", "cg_iterations_max", "cg_residual_max", "min_gap_over_hr", "converged", "wall_s")
+_DIAGNOSTICS = ("steps", "rejected", "direct_solves", "cg_iterations_max", "cg_residual_max", "min_gap_over_hr", "converged", "wall_s")
 COLUMNS = ("strain", "time") + _sim.OBSERVABLES + _DIAGNOSTICS
 
 
@@ -233,6 +233,7 @@ def run(
             row.update(
                 steps=int(cs.steps),
                 rejected=int(cs.rejected),
+                direct_solves=int(cs.direct_solves),
                 cg_iterations_max=int(cs.max_iterations),
                 cg_residual_max=float(cs.max_residual),
                 min_gap_over_hr=float(cs.min_gap_over_hr),

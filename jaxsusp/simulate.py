@@ -131,22 +131,31 @@ class Evaluation(NamedTuple):
     """Everything one velocity solve gives (N particles, P pairs).
 
     v: (N, 6) disturbance velocities; gammadot: () shear rate;
-    contacts: ContactForces or None; geom: PairGeometry;
+    contacts: ContactForces or None and geom: PairGeometry, both of the K pairs
+    in range (neighbours.pairs_in_range); slots: (K,) their list slots
+    (padding = P; neighbours.to_slots scatters per-pair data back);
     obs: dict name -> () observable (OBSERVABLES);
     info: dict of solver diagnostics (iterations, residual, converged,
-    min_gap_over_hr, n_contacts, torque_residual).
+    min_gap_over_hr, n_contacts, range_overflow).
     """
 
     v: jax.Array
     gammadot: jax.Array
     contacts: object
     geom: object
+    slots: jax.Array
     obs: dict
     info: dict
 
 
 class ChunkStats(NamedTuple):
-    """Strain-weighted averages and extremes over one advance() call."""
+    """Strain-weighted averages and extremes over one advance() call.
+
+    rejected: implicit steps solved again with a shorter step (adaptive: the
+    controller's rejections); direct_solves: velocity solves that fell back to
+    dense Cholesky (adaptive: 1 if any did); overflow: neighbour list or pairs
+    in range beyond capacity (reallocate and redo the chunk).
+    """
 
     mean: dict
     steps: jax.Array
@@ -157,6 +166,7 @@ class ChunkStats(NamedTuple):
     min_gap_over_hr: jax.Array
     overflow: jax.Array
     finite: jax.Array
+    direct_solves: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,6 +200,10 @@ def make_simulation(
     max_strain_step: float = 2e-3,
     gap_fraction: float = 0.5,
     compression_fraction: float | None = None,
+    direct_fallback: bool = True,
+    range_fraction: float = 0.4,
+    accept_fraction: float = 0.75,
+    max_rejections: int = 6,
     max_steps: int = 2_000_000,
 ):
     """Build the pure functions of a scene.
@@ -201,17 +215,31 @@ def make_simulation(
         automatic step (euler without a fixed dt).
       compression_fraction: implicit step: largest compression of a contact per
         step, in units of max(delta, delta_c); None (default) = no such bound.
-        The linearised springs are stable at any step; the room-to-the-wall
-        bound usually keeps gaps above 0.2 hr but NOT always: at Gamma = 1e3,
-        phi = 0.56 and (Brizmer) Gamma = 1e-3 pairs are driven through the
-        wall (benchmarks/results/stability.md); compression_fraction = 0.3
-        fixes two of those cases. On phi = 0.45, Gamma = 1 the automatic step
-        (~2e-3 strain) gives eta within 0.08 % of the reference over a
-        0.05-strain window; the error is irregular above dt ~ 1e-4 and first
-        order only below (benchmarks/results/error_vs_runtime.md).
+        The linearised springs are stable at any step; what keeps gaps above
+        0.2 hr is the room-to-the-wall bound, applied before the solve with the
+        previous velocities (gap_fraction) and checked after it with the solved
+        ones (accept_fraction, step rejection). Stability suite
+        (benchmarks/results/stability.md): Gamma 1e-3..1e3, stress control,
+        phi up to 0.56 at N = 100 hold the gap; phi = 0.56 at N = 40 jams (a
+        rigid spanning network, Z ~ 4.2: the stress diverges under rate
+        control). On phi = 0.45, Gamma = 1 the automatic step (~2e-3 strain)
+        gives eta within 0.08 % of the reference over a 0.05-strain window;
+        the error is irregular above dt ~ 1e-4 and first order only below
+        (benchmarks/results/error_vs_runtime.md).
       max_strain_step: largest strain increment of one step (automatic steps).
       gap_fraction: largest fraction of its room to the wall (gap - 0.2 hr)
         that a closing pair may use in one step (automatic steps).
+      accept_fraction, max_rejections: implicit step: a step whose solved
+        velocities close a pair by more than accept_fraction of its room to the
+        wall is rejected and solved again with a shorter step (at most
+        max_rejections times; counted in ChunkStats.rejected).
+      direct_fallback: where CG does not converge within cg_maxiter (a stiff,
+        jammed contact network), solve the same system by dense Cholesky
+        (N <= 500, near field only); counted in ChunkStats.direct_solves.
+      range_fraction: capacity of the pairs within range (lubrication cut-off or
+        asperity range) as a fraction of the neighbour list's pair slots (about
+        0.2 are in range at phi = 0.45); more is reported as overflow, and
+        reallocate() grows both.
       max_steps: cap on steps per advance() call (reported, never silent).
     """
     radii_np = np.asarray(scene.radii(), dtype=float)
@@ -240,6 +268,8 @@ def make_simulation(
         ff = _farfield.far_field_model(radii_np, L, gmres_tol=cg_tol)
     # ---- end far field ----
     fixed_dt = scene.dt
+    # Dense (6N)^2 matrices only where they are small (N = 500: 144 MB).
+    use_direct_fallback = direct_fallback and n <= 500 and not far_field
     implicit_contacts = scene.integrator == "implicit" and has_contact
     # First-step rate estimate under stress control: Einstein's viscosity.
     rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if stress_control else 1.0
@@ -255,6 +285,16 @@ def make_simulation(
         stress=jnp.asarray(scene.target_stress if stress_control else 0.0, float),
     )
 
+    def range_capacity(state):
+        """Static number K of packed pair slots (neighbours.pairs_in_range): a
+        fixed fraction of the list's capacity, so it grows with reallocate(); all
+        slots once the list holds every other particle (small boxes: the list
+        cannot grow further)."""
+        p_cap = state.y.shape[0]
+        if state.nbrs.idx.shape[1] >= n - 1:
+            return p_cap
+        return min(p_cap, max(int(math.ceil(range_fraction * p_cap)), 8))
+
     def geometry(state):
         geom = _nb.pair_geometry(state.u, radii, _nb.pairs(state.nbrs), L, state.offset, jnp.inf)
         if lub:
@@ -267,37 +307,43 @@ def make_simulation(
         """One velocity solve. With ``dt`` (implicit step) the contact springs are
         linearised: forces at the end of the step F_c + dt dF/dt(V) enter the
         balance, (R_FU + dt J^T k J) V = gammadot R_FE:E_hat + F_c + affine terms."""
-        geom = geometry(state)
+        geom, slots, range_overflow = _nb.pairs_in_range(geometry(state), range_capacity(state))
         implicit = dt is not None and has_contact
         if has_contact:
-            cf = _cf.contact_forces(geom, state.y, p, friction=has_friction)
+            y = state.y[jnp.minimum(slots, state.y.shape[0] - 1)]
+            cf = _cf.contact_forces(geom, y, p, friction=has_friction)
             f_c = _cf.particle_forces(geom, cf, n)
         else:
             cf = None
             f_c = jnp.zeros((n, 6))
         nf = hydro.assemble(geom)
-        blocks = hydro.diagonal_blocks(nf)
         if implicit:
             k = _cf.contact_stiffness(geom, cf, p, friction=has_friction)
-
-            def apply(v):
-                return hydro.apply(nf, v) - dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, v, 0.0), n)
-
-            blocks = blocks + dt * _cf.stiffness_diagonal_blocks(geom, k, n)
+            # Springs and lubrication in one set of pair blocks: one product per CG iteration.
+            springs = dt * _cf.stiffness_pair_blocks(geom, k)
+            op = _hyd.NearField(geom.i, geom.j, springs, None, None, None) if nf is None else nf._replace(fu=nf.fu + springs)
             # The affine shear compresses and shears the springs too (per unit rate).
             affine = dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, jnp.zeros((n, 6)), 1.0), n)
         else:
-            apply = lambda v: hydro.apply(nf, v)
+            op = nf
             affine = jnp.zeros((n, 6))
-        precond = _solve.block_jacobi(blocks)
+        apply = lambda v: hydro.apply(op, v)
+        precond = _solve.block_jacobi(hydro.diagonal_blocks(op))
         f_shear = hydro.shear_forcing(nf)
         f_e = f_shear + affine
+
+        direct_solves = []
 
         def solve(b, x0):
             if not lub and not implicit:
                 # Diagonal drag: the preconditioner is the exact inverse.
                 return precond(b), _solve.SolveInfo(jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool))
-            return _solve.pcg(apply, b, precond, x0=x0, tol=cg_tol, maxiter=cg_maxiter)
+            iterative = lambda b_, x0_: _solve.pcg(apply, b_, precond, x0=x0_, tol=cg_tol, maxiter=cg_maxiter)
+            if not use_direct_fallback:
+                return iterative(b, x0)
+            x, info, used = _solve.with_direct_fallback(iterative, lambda: hydro.dense(op), cg_tol)(b, x0)
+            direct_solves.append(used)
+            return x, info
 
         def effective(cf_, v, g):
             """Contact forces at the end of the implicit step (those in the balance)."""
@@ -409,11 +455,14 @@ def make_simulation(
         bal = jnp.sqrt(jnp.sum((fe_v - rv + f_c_eff) ** 2)) / jnp.maximum(scale, 1e-300)
         real = geom.i != geom.j
         min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
-        info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap, n_contacts=n_c)
+        info = dict(
+            iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap, n_contacts=n_c, range_overflow=range_overflow
+        )
+        info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct_solves) if direct_solves else jnp.zeros((), jnp.int32)
         if far_field:  # ---- far field: the coupled residual is the balance (velocity form) ----
             info["balance"] = resid
             info["fft_round_trips"] = sum(i.fft_round_trips for i in ff_infos)
-        return Evaluation(v, gammadot, cf_eff, geom, obs, info)
+        return Evaluation(v, gammadot, cf_eff, geom, slots, obs, info)
 
     def gap_bound(geom, v, gammadot, p):
         """Time for the fastest closing pair to use gap_fraction of its room to the wall.
@@ -423,16 +472,18 @@ def make_simulation(
         du = v[geom.j, :3] - v[geom.i, :3]
         du = du.at[:, 0].add(gammadot * geom.r[:, 1])
         closing = -jnp.sum(du * geom.n, -1)
-        room = jnp.maximum(geom.gap - 0.2 * p.hr, 0.01 * p.hr)
+        # The floor lets a pair resting on the wall move at all; it is kept far
+        # below the wall's scale (the wall force is 1e6 Lc at 1e-4 hr from it).
+        room = jnp.maximum(geom.gap - 0.2 * p.hr, 1e-4 * p.hr)
         near = (geom.i != geom.j) & (closing > 0)
         return jnp.min(jnp.where(near, gap_fraction * room / jnp.where(near, closing, 1.0), jnp.inf))
 
-    def time_step(ev, p):
+    def time_step(ev, p, geom_all):
         """Explicit stability bound (time units) of the contact springs and gaps."""
         if fixed_dt is not None:
             return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
         geom, cf = ev.geom, ev.contacts
-        dt = jnp.minimum(max_strain_step / jnp.maximum(jnp.abs(ev.gammadot), 1e-12), gap_bound(geom, ev.v, ev.gammadot, p))
+        dt = jnp.minimum(max_strain_step / jnp.maximum(jnp.abs(ev.gammadot), 1e-12), gap_bound(geom_all, ev.v, ev.gammadot, p))
         if has_contact:
             closed = cf.closed
             kn = _law.normal_stiffness(jnp.where(closed, cf.delta, 0.0), p.lc, p.delta_c, p.hr, p.nu)
@@ -450,7 +501,7 @@ def make_simulation(
             dt = jnp.minimum(dt, dt_safety / jnp.maximum(lam, 1e-300))
         return dt
 
-    def implicit_time_step(state, p):
+    def implicit_time_step(state, p, geom):
         """Accuracy bound of the implicit step, from the previous step's velocities
         and shear rate: the flow moves by at most max_strain_step, the fastest
         closing pair by gap_fraction of its room to the wall, and no contact
@@ -459,7 +510,6 @@ def make_simulation(
         g = state.rate
         if fixed_dt is not None:
             return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(g), 1e-12)
-        geom = geometry(state)
         dt = jnp.minimum(max_strain_step / jnp.maximum(jnp.abs(g), 1e-12), gap_bound(geom, state.v_guess, g, p))
         if has_contact and compression_fraction is not None:
             delta = p.hr - geom.gap
@@ -499,25 +549,53 @@ def make_simulation(
         """+1 for forward shear, -1 for reversed shear (negative rate or stress)."""
         return jnp.where((p.stress if stress_control else p.gammadot) < 0, -1.0, 1.0)
 
+    def implicit_evaluation(state, p, dt, geom_all):
+        """Solve the implicit step, rejecting it while the solved velocities close a
+        pair by more than accept_fraction of its room to the wall.
+
+        The step was sized from the previous step's velocities; when the new ones
+        are much faster (a contact network forming or releasing, very weak walls
+        at large Gamma) the step is shrunk and solved again (at most
+        max_rejections times). Returns (Evaluation, dt, rejections)."""
+        if fixed_dt is not None:
+            return evaluate(state, p, dt), dt, jnp.zeros((), jnp.int32)
+        factor = accept_fraction / gap_fraction
+
+        def cond(c):
+            _, _, k, ok = c
+            return ~ok & (k <= max_rejections)
+
+        def body(c):
+            ev, dt_, k, _ = c
+            # gap_bound(ev) is the step that uses gap_fraction of the room at ev's velocities.
+            dt_ = jnp.where(k == 0, dt_, jnp.minimum(gap_bound(geom_all, ev.v, ev.gammadot, p), 0.5 * dt_))
+            ev = evaluate(state, p, dt_)
+            return ev, dt_, k + 1, dt_ <= factor * gap_bound(geom_all, ev.v, ev.gammadot, p)
+
+        blank = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda: evaluate(state, p, dt)))
+        ev, dt, k, _ = jax.lax.while_loop(cond, body, (blank, dt, jnp.zeros((), jnp.int32), jnp.zeros((), bool)))
+        return ev, dt, k - 1
+
     def euler_step(state, p, remaining_strain):
+        geom_all = geometry(state)
+        rejected = jnp.zeros((), jnp.int32)
         if implicit_contacts:
-            dt = implicit_time_step(state, p)
             g = jnp.maximum(jnp.abs(state.rate), 1e-12)
-            dt = jnp.minimum(dt, remaining_strain / g)
+            dt = jnp.minimum(implicit_time_step(state, p, geom_all), remaining_strain / g)
             # Under stress control the rate found may differ from the estimate:
             # the last step of a chunk may then overshoot strain_end slightly.
-            ev = evaluate(state, p, dt)
+            ev, dt, rejected = implicit_evaluation(state, p, dt, geom_all)
         else:
             ev = evaluate(state, p)
-            dt = time_step(ev, p)
+            dt = time_step(ev, p, geom_all)
             g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
             dt = jnp.minimum(dt, remaining_strain / g)
         if has_friction:
             u_t = _cf.contact_velocity(ev.geom, ev.v, ev.gammadot)
-            y_new = jnp.where(ev.contacts.closed[:, None], ev.contacts.y + u_t * dt, 0.0)
+            y_new = _nb.to_slots(ev.slots, jnp.where(ev.contacts.closed[:, None], ev.contacts.y + u_t * dt, 0.0), state.y.shape[0])
         else:
             y_new = state.y
-        return _move(state, ev, dt, y_new), ev, dt
+        return _move(state, ev, dt, y_new), ev, dt, rejected
 
     def accumulate(acc, ev, dg):
         """Strain-weighted sums; per-contact means are weighted by the contact count too."""
@@ -528,6 +606,9 @@ def make_simulation(
             out[key] = acc[key] + ev.obs[key] * w
         out["_w"] = acc["_w"] + dg
         out["_wc"] = acc["_wc"] + dg * n_c
+        # Not strain-weighted: any overflowing evaluation makes it positive.
+        out["_overflow"] = acc["_overflow"] + ev.info["range_overflow"].astype(dg.dtype)
+        out["_direct"] = acc["_direct"] + ev.info["direct_solves"].astype(dg.dtype)
         return out
 
     def averages(acc):
@@ -539,6 +620,8 @@ def make_simulation(
         acc = {k: jnp.zeros(()) for k in OBSERVABLES}
         acc["_w"] = jnp.zeros(())
         acc["_wc"] = jnp.zeros(())
+        acc["_overflow"] = jnp.zeros(())
+        acc["_direct"] = jnp.zeros(())
         return acc
 
     def advance_euler(state, p, strain_end):
@@ -549,14 +632,15 @@ def make_simulation(
             return (sgn * (strain_end - st.strain) > 1e-12) & (k < max_steps)
 
         def body(c):
-            st, k, acc, it, res, conv, gmin, fin = c
-            st2, ev, dt = euler_step(st, p, sgn * (strain_end - st.strain))
+            st, k, acc, rej, it, res, conv, gmin, fin = c
+            st2, ev, dt, n_rej = euler_step(st, p, sgn * (strain_end - st.strain))
             acc = accumulate(acc, ev, jnp.abs(ev.gammadot) * dt)
             ok = jnp.all(jnp.isfinite(st2.u)) & jnp.isfinite(ev.obs["eta"]) & jnp.all(jnp.isfinite(st2.y))
             return (
                 st2,
                 k + 1,
                 acc,
+                rej + n_rej,
                 jnp.maximum(it, ev.info["iterations"]),
                 jnp.maximum(res, ev.info["residual"]),
                 conv & ev.info["converged"],
@@ -564,10 +648,11 @@ def make_simulation(
                 fin & ok,
             )
 
-        init = (state, jnp.zeros((), jnp.int32), zero_acc(), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
-        st, k, acc, it, res, conv, gmin, fin = jax.lax.while_loop(cond, body, init)
-        overflow = st.nbrs.did_buffer_overflow != 0
-        return st, ChunkStats(averages(acc), k, jnp.zeros((), jnp.int32), it, res, conv, gmin, overflow, fin)
+        zi = jnp.zeros((), jnp.int32)
+        init = (state, zi, zero_acc(), zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
+        st, k, acc, rej, it, res, conv, gmin, fin = jax.lax.while_loop(cond, body, init)
+        overflow = (st.nbrs.did_buffer_overflow != 0) | (acc["_overflow"] > 0)
+        return st, ChunkStats(averages(acc), k, rej, it, res, conv, gmin, overflow, fin, acc["_direct"].astype(jnp.int32))
 
     advance_impl = advance_euler
     if scene.integrator == "adaptive":

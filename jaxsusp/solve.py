@@ -13,7 +13,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["SolveInfo", "pcg", "block_jacobi"]
+__all__ = ["SolveInfo", "pcg", "block_jacobi", "cholesky_solve", "with_direct_fallback"]
 
 
 class SolveInfo(NamedTuple):
@@ -96,3 +96,34 @@ def block_jacobi(blocks: jax.Array) -> Callable:
     """
     inv = jnp.linalg.inv(blocks)
     return lambda r: jnp.einsum("nij,nj->ni", inv, r)
+
+
+def cholesky_solve(a: jax.Array, b: jax.Array, tol: float):
+    """Direct solve of A x = b, A (n, n) symmetric positive definite, b any shape of
+    n entries; SolveInfo with iterations 0 and the true relative residual."""
+    x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a), b.reshape(-1)).reshape(b.shape)
+    b_norm = jnp.sqrt(_dot(b, b))
+    r = b.reshape(-1) - a @ x.reshape(-1)
+    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
+    # NaN (a failed factorisation) compares False: reported as not converged.
+    return x, SolveInfo(jnp.zeros((), jnp.int32), res, res <= 10 * tol)
+
+
+def with_direct_fallback(iterative: Callable, dense: Callable, tol: float) -> Callable:
+    """b, x0 -> (x, SolveInfo, used_direct): the iterative solve, and where it did
+    not converge a dense Cholesky solve of the same system (small systems only:
+    ``dense()`` builds the (n, n) matrix, in the untaken branch at no cost).
+    The iteration count of the failed attempt is kept in the report."""
+
+    def solve(b, x0):
+        x, info = iterative(b, x0)
+
+        def direct(_):
+            xd, infod = cholesky_solve(dense(), b, tol)
+            return xd, infod._replace(iterations=info.iterations)
+
+        used_direct = ~info.converged
+        x, info = jax.lax.cond(info.converged, lambda _: (x, info), direct, None)
+        return x, info, used_direct
+
+    return solve

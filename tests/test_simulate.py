@@ -168,3 +168,86 @@ def test_frictional_viscosity_above_frictionless():
     assert ef.mean > e0.mean + 2 * np.hypot(ef.stderr, e0.stderr)
     # The difference is the contact part (tangential forces do the work).
     assert frictional.summary["eta_contact_tangential"].mean > 0.1 * frictional.summary["eta_contact"].mean
+
+
+def test_pairs_in_range_change_nothing(dense):
+    """Packing the pairs in range (the CG works on those only) gives the same
+    evaluation as carrying every listed slot, and the same implicit step."""
+    scene, sim, st, ev = dense
+    full = make_simulation(scene, cg_tol=1e-10, range_fraction=1.0)
+    ev_full = full.evaluate(st, full.params)
+    assert ev.geom.i.shape[0] < ev_full.geom.i.shape[0]
+    for key in ("eta", "eta_contact", "N1", "contact_number", "mu_mean"):
+        np.testing.assert_allclose(float(ev.obs[key]), float(ev_full.obs[key]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ev.v), np.asarray(ev_full.v), atol=1e-9)
+    a, _ = sim.advance(st, sim.params, float(st.strain) + 0.02)
+    b, _ = full.advance(st, full.params, float(st.strain) + 0.02)
+    np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(a.y), np.asarray(b.y), atol=1e-10)
+
+
+def test_pairs_in_range_overflow_is_reported(dense):
+    """Fewer packed slots than pairs in range: the chunk reports overflow (the
+    caller reallocates), never drops pairs silently."""
+    scene, sim, st, ev = dense
+    in_range = int(jnp.sum(ev.geom.mask))
+    small = make_simulation(scene, range_fraction=0.5 * in_range / st.y.shape[0])
+    assert bool(small.evaluate(st, small.params).info["range_overflow"])
+    _, cs = small.advance(st, small.params, float(st.strain) + 0.002)
+    assert bool(cs.overflow)
+    grown = small.reallocate(small.reallocate(st))
+    assert not bool(small.evaluate(grown, small.params).info["range_overflow"])
+
+
+def test_spring_pair_blocks_are_the_spring_rate(dense):
+    """The implicit step's pair blocks J^T k J act on V as minus the rate of change
+    of the spring forces (both as generalised forces on the particles)."""
+    scene, sim, st, ev = dense
+    g = ev.geom
+    k = cfm.contact_stiffness(g, ev.contacts, sim.params)
+    assert float(jnp.max(k.kt)) > 0 and float(jnp.max(k.kn)) > 0
+    v = jax.random.normal(jax.random.PRNGKey(3), (len(sim.radii), 6))
+    blocks = cfm.stiffness_pair_blocks(g, k)
+    pv = jnp.einsum("pkl,pl->pk", blocks, jnp.concatenate([v[g.i], v[g.j]], 1))
+    got = jnp.zeros_like(v).at[g.i].add(pv[:, :6]).at[g.j].add(pv[:, 6:])
+    want = -cfm.pair_to_particles(g, cfm.spring_force_rate(g, k, v, 0.0), len(sim.radii))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(want))))
+    np.testing.assert_allclose(np.asarray(blocks), np.asarray(jnp.swapaxes(blocks, 1, 2)), atol=1e-12 * float(jnp.max(blocks)))
+
+
+def test_direct_fallback_solves_what_cg_does_not(dense):
+    """CG capped far below convergence: the dense Cholesky fallback gives the
+    converged velocities and is counted."""
+    scene, sim, st, ev = dense
+    capped = make_simulation(scene, cg_tol=1e-10, cg_maxiter=2)
+    ev_c = capped.evaluate(st, capped.params, 1e-3)
+    ev_ref = sim.evaluate(st, sim.params, 1e-3)
+    assert int(ev_c.info["direct_solves"]) == 1 and int(ev_ref.info["direct_solves"]) == 0
+    assert bool(ev_c.info["converged"]) and float(ev_c.info["residual"]) < 1e-10
+    np.testing.assert_allclose(np.asarray(ev_c.v), np.asarray(ev_ref.v), atol=1e-8 * float(jnp.max(jnp.abs(ev_ref.v))))
+    off = make_simulation(scene, cg_tol=1e-10, cg_maxiter=2, direct_fallback=False)
+    assert not bool(off.evaluate(st, off.params, 1e-3).info["converged"])
+
+
+def test_weak_wall_at_high_rate_holds_by_step_rejection():
+    """Gamma = 1e3: Lc = 6 pi / Gamma is so small that every contact is pressed
+    onto the 0.8 hr wall. Steps sized from the previous velocities would drive
+    pairs through it; rejecting steps whose solved velocities use more than 3/4
+    of a pair's room keeps every gap above 0.2 hr."""
+    scene = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1e3)
+    sim = make_simulation(scene)
+    x, _ = random_packing(scene)
+    st = sim.init(x / scene.box_length)
+    rejected, gmin = 0, np.inf
+    for target in np.arange(0.05, 0.301, 0.05):
+        while True:
+            new, cs = sim.advance(st, sim.params, float(target))
+            if not bool(cs.overflow):
+                break
+            st = sim.reallocate(st)
+        st = new
+        assert bool(cs.finite) and bool(cs.all_converged)
+        rejected += int(cs.rejected)
+        gmin = min(gmin, float(cs.min_gap_over_hr))
+    assert rejected > 0, "the case no longer exercises step rejection"
+    assert 0.2 <= gmin < 0.21, gmin
