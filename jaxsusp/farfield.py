@@ -10,18 +10,28 @@ F, T the forces the particles exert on the fluid). Everything that FCM's
 smooth Gaussian pair interaction does not contain is a resistance correction
 R_corr acting on V:
 
-* the pair lubrication of jaxsusp.lubrication.pair_resistance. Those blocks are
-  the SINGULAR terms only, c1/xi + c2 ln(1/xi) of the exact two-sphere
-  functions, tapered (C1) to zero at the lubrication cut-off. FCM's own pair
-  resistance is bounded at contact (the Gaussians overlap smoothly), so it
-  holds no part of those terms: "R_lub(exact) - R_lub(FCM's pair)" is taken
-  as the singular part alone, the standard FCM + lubrication split of
-  Yeo & Maxey 2010 (J. Comput. Phys. 229:2401) and of Stokesian dynamics
-  (Sierou & Brady 2001) with the regular O(1) remainder neglected. Nothing is
-  subtracted: the O(1) difference between the exact pair and FCM's pair is left
-  out, and it is what the squeeze test of tests/test_farfield.py measures
-  (within ~15 % of the exact X11A - X12A from xi = 1e-3 to 1). The taper keeps
-  the correction, and so the step, continuous at the cut-off;
+* the near-field pair correction of jaxsusp.fcm_pair (Yeo & Maxey 2010,
+  J. Comput. Phys. 229:2401; Dance & Maxey 2003):
+  R_corr(pair) = R_exact_2body(r) - R_FCM_2body(r), all 22 scalar functions of
+  the grand resistance (F, T, S from V, E), both for an isolated pair in
+  unbounded fluid. R_exact_2body: jaxsusp.lubrication.resistance_scalars
+  (twin multipoles, exact at every gap). R_FCM_2body: the inverse of FCM's own
+  22 x 22 pair grand mobility with exactly the unknowns of (*) below (Gaussian
+  monopoles sigma = a/sqrt(pi), torque and stresslet dipoles sigma_D =
+  a/(6 sqrt(pi))^(1/3), rigidity imposed through the stresslets), built from
+  closed-form derivatives of the Gaussian-regularised Stokeslet
+  (fcm_pair.pair_grand_mobility). The smooth remainder of the difference is
+  tabulated against xi = gap/abar at build time for each pair of radii kinds
+  and interpolated (cubic spline in ln xi) in jit; the singular part
+  c1/xi + c2 ln(1/xi) is evaluated in closed form. The correction is tapered
+  (C1) to zero at the lubrication cut-off, so the step stays continuous;
+  beyond it the pair is FCM's alone (FCM's own squeeze resistance is 8.5 %
+  low at xi = 0.5, 1.7 % at xi = 1, unbounded: a cut-off of 1 rather than the
+  default 0.5 removes most of that). The total squeeze resistance of a pair in
+  the box L = 10, FCM + correction, is the exact X11A - X12A to < 0.6 % below
+  the taper, the rest being the periodic images (tests/test_farfield.py).
+  FarFieldModel.near_field is the scene's near-field operator with these
+  blocks (drag + R_corr, hydrodynamics.NearFieldModel interface);
 * the isolated-sphere drag in the scene's near-field operator is NOT a
   correction: FCM's sigma = a/sqrt(pi), sigma_D give exactly 6 pi eta a,
   8 pi eta a^3 and the Einstein stresslet; it is subtracted from the operator
@@ -71,6 +81,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import fcm as _fcm
+from . import fcm_pair as _fcm_pair
+from . import hydrodynamics as _hyd
 from . import solve as _solve
 from .hydrodynamics import E_HAT
 
@@ -200,12 +212,20 @@ class FarFieldModel:
       (20/3) pi a^3 E_hat (the part of hydrodynamics.stresslets FCM already has).
     solve(positions, strain_offset, near_apply, near_precondition, forcing,
           gammadot, v_guess=None) -> CoupledSolution, see its docstring.
+    near_field: hydrodynamics.NearFieldModel whose pair blocks are the FCM
+      correction R_exact_2body - R_FCM_2body (fcm_pair), tapered to zero at the
+      cut-off; its assemble(geom), apply, diagonal_blocks, shear_forcing,
+      stresslets are what the scene passes to solve (near_apply = D + R_corr).
+      None when built with lubrication=False.
+    correction: the fcm_pair.FCMCorrection tables (None without lubrication).
     """
 
     fcm: _fcm.FCMSolver
     drag: jax.Array
     einstein: jax.Array
     solve: Callable
+    near_field: _hyd.NearFieldModel | None = None
+    correction: _fcm_pair.FCMCorrection | None = None
 
 
 def far_field_model(
@@ -219,6 +239,10 @@ def far_field_model(
     max_restarts: int = 10,
     precondition_tol: float = 1e-3,
     precondition_maxiter: int = 200,
+    lubrication: bool = True,
+    gap_cutoff: float = 0.5,
+    taper: float = 0.5,
+    xi_floor: float = 1e-4,
 ) -> FarFieldModel:
     """Build the coupled far-field solve (eta0 = 1, lengths in a1).
 
@@ -233,6 +257,11 @@ def far_field_model(
       restart, max_restarts: GMRES Krylov dimension and cycle cap (static).
       precondition_tol, precondition_maxiter: inner near-field PCG of the
         preconditioner (a loose tolerance is enough: flexible GMRES).
+      lubrication: build the near-field correction (near_field, correction).
+      gap_cutoff, taper, xi_floor: of the correction, as
+        lubrication.pair_resistance (gap_cutoff in units of the pair's mean
+        radius, in (0, 1]; the scene's lubrication_cutoff). The scene's pair
+        mask must keep the pairs with gap < gap_cutoff (a_i + a_j)/2.
     Raises:
       ValueError: non-positive radii or box, bad tolerances, or an FCM window
         that does not fit the grid (box too small for the particles).
@@ -314,4 +343,12 @@ def far_field_model(
                            fft_round_trips=its + cycles + 2, preconditioner_iterations=inner)
         return CoupledSolution(v, project(s), info)
 
-    return FarFieldModel(solver, drag, einstein, solve)
+    near_field = correction = None
+    if lubrication:
+        correction = _fcm_pair.fcm_correction(np.unique(radii_np), cutoff=gap_cutoff, taper=taper,
+                                              xi_floor=xi_floor)
+        # The scene's near-field operator with the correction blocks in place of the
+        # full lubrication (drag, Einstein stresslet and the products are hydrodynamics').
+        near_field = _hyd.near_field_model(a, lubrication=True, gap_cutoff=gap_cutoff,
+                                           pair_resistance=correction.pair_resistance)
+    return FarFieldModel(solver, drag, einstein, solve, near_field, correction)

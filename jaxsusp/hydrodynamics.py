@@ -64,7 +64,7 @@ class NearFieldModel:
     lubrication: bool
 
 
-def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, eta: float = 1.0):
+def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, eta: float = 1.0, pair_resistance=None):
     """Factory of the near-field resistance operator (jax-md style closures).
 
     Args:
@@ -73,6 +73,9 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
       gap_cutoff: lubrication cut-off on the surface gap, in units of the pair's
         mean radius (a_i + a_j)/2; forms are tapered smoothly to zero there.
       eta: suspending-fluid viscosity (1 in simulator units).
+      pair_resistance: (r, a_i, a_j) -> lubrication.PairResistance, the pair
+        blocks (default: the full lubrication, lubrication.pair_resistance with
+        this cut-off; the far field passes its FCM correction, fcm_pair).
     Returns:
       NearFieldModel with
         assemble(geom) -> NearField | None
@@ -90,13 +93,16 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
     )
     einstein = (20.0 / 3.0) * jnp.pi * eta * radii**3
 
-    if lubrication:
+    if lubrication and pair_resistance is None:
         from . import lubrication as _lub
+
+        def pair_resistance(r, a_i, a_j):
+            return _lub.pair_resistance(r, a_i, a_j, eta=eta, cutoff=gap_cutoff)
 
     def assemble(geom):
         if not lubrication:
             return None
-        pr = _lub.pair_resistance(geom.r, geom.a_i, geom.a_j, eta=eta, cutoff=gap_cutoff)
+        pr = pair_resistance(geom.r, geom.a_i, geom.a_j)
         m = geom.mask.astype(geom.r.dtype)
         fe = jnp.einsum("pkab,ab->pk", pr.fe, E_HAT)
         se = jnp.einsum("pqcdab,ab->pqcd", pr.se, E_HAT)

@@ -580,7 +580,9 @@ class _PairScalars(NamedTuple):
     f2: dict              # the same with sphere j first (lam = a_i/a_j)
 
 
-def _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor):
+def pair_gap(r, a_i, a_j):
+    """(d, a_i, a_j, xi): unit vector i -> j (finite at r = 0), the radii broadcast
+    to r.shape[:-1], and the scaled gap xi = s / ((a_i + a_j)/2)."""
     r = jnp.asarray(r)
     dtype = jnp.result_type(r, a_i, a_j, float)
     r = r.astype(dtype)
@@ -588,7 +590,11 @@ def _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor):
     a_i = jnp.broadcast_to(jnp.asarray(a_i, dtype), batch)
     a_j = jnp.broadcast_to(jnp.asarray(a_j, dtype), batch)
     norm, d = _safe_norm(r)
-    xi = (norm - a_i - a_j) / (0.5 * (a_i + a_j))
+    return d, a_i, a_j, (norm - a_i - a_j) / (0.5 * (a_i + a_j))
+
+
+def _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor):
+    d, a_i, a_j, xi = pair_gap(r, a_i, a_j)
     w = taper_weight(xi, cutoff, taper)
     # Overlaps and tiny gaps are frozen at the floor: a where on the input is
     # enough, the forms being smooth there (the value and gradient stay finite).
@@ -621,8 +627,9 @@ def _h_tensor(y, d):
     return y[..., None, None, None] * t
 
 
-def _m_tensor(x, y, d):
-    """x d0_ijkl + y d1_ijkl (Kim & Karrila 11.3; the Z^M term has no singular part)."""
+def _m_tensor(x, y, d, z=None):
+    """x d0_ijkl + y d1_ijkl (+ z d2_ijkl) (Kim & Karrila 11.3; the Z^M term has no
+    singular part: only full scalar sets, e.g. jaxsusp.fcm_pair's, carry it)."""
     eye = jnp.eye(3, dtype=d.dtype)
     dd = d[..., :, None] * d[..., None, :]
     dev = dd - eye / 3.0
@@ -632,31 +639,25 @@ def _m_tensor(x, y, d):
     mix = (jnp.einsum("...ik,jl->...ijkl", dd, eye) + jnp.einsum("...jk,il->...ijkl", dd, eye)
            + jnp.einsum("...il,jk->...ijkl", dd, eye) + jnp.einsum("...jl,ik->...ijkl", dd, eye))
     d1 = 0.5 * (mix - 4.0 * dddd)
-    return x[..., None, None, None, None] * d0 + y[..., None, None, None, None] * d1
+    out = x[..., None, None, None, None] * d0 + y[..., None, None, None, None] * d1
+    if z is None:
+        return out
+    ident = 0.5 * (jnp.einsum("ik,jl->ijkl", eye, eye) + jnp.einsum("il,jk->ijkl", eye, eye)) \
+        - jnp.einsum("ij,kl->ijkl", eye, eye) / 3.0
+    return out + z[..., None, None, None, None] * (ident - d0 - d1)
 
 
-def pair_resistance(r, a_i, a_j, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4) -> PairResistance:
-    """Lubrication resistance blocks of the pairs (i, j).
+def assemble_blocks(d, a_i, a_j, f1, f2, eta=1.0) -> PairResistance:
+    """Pair blocks (PairResistance conventions, module docstring) from scalar functions.
 
     Args:
-      r: (..., 3) x_j - x_i (minimum image, from the caller).
-      a_i, a_j: radii, broadcastable to r.shape[:-1].
-      eta: viscosity.
-      cutoff: gap cut-off in units of the mean radius (a_i + a_j)/2, in (0, 1]
-        (static); the blocks and their derivatives vanish at
-        s = cutoff (a_i + a_j)/2. Default 0.5.
-      taper: fraction of the cutoff over which the C1 smoothstep acts, (0, 1]
-        (static). Default 0.5: full singular forms for xi <= 0.25, tapered on
-        0.25 < xi < 0.5.
-      xi_floor: scaled gaps below it (and overlaps) are evaluated at it
-        (static). Default 1e-4, below the contact law's s > 0.2 hr ~ 1e-3.
-    Returns:
-      PairResistance(fu, fe, su, se), see the module docstring for the
-      conventions; singular (lubrication) terms only.
+      d: (..., 3) unit vector i -> j; a_i, a_j: (...) radii; eta: viscosity.
+      f1: dict of the scalar functions (XA11, ..., XM12, YM12 and optionally
+        ZM11, ZM12) with sphere i first (lam = a_j/a_i), Jeffrey & Onishi's
+        normalisation; f2: the same with sphere j first (lam = a_i/a_j).
+    A21 = A12^T, C21 = C12^T, fe from su by reciprocity, se = M11 + M12 per
+    sphere (the pair sees one ambient strain).
     """
-    cutoff, taper, xi_floor = _check_options(cutoff, taper, xi_floor)
-    ps = _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor)
-    d, a_i, a_j, f1, f2 = ps
     dtype = d.dtype
     eye = jnp.eye(3, dtype=dtype)
     dd = d[..., :, None] * d[..., None, :]
@@ -708,12 +709,38 @@ def pair_resistance(r, a_i, a_j, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4) 
     fe = jnp.moveaxis(su_i + su_j, -1, -3)                              # reciprocity
 
     s20 = (20.0 / 3.0) * pi_eta
+    zm = "ZM11" in f1
     se_i = (s20 * a_i**3)[..., None, None, None, None] * _m_tensor(
-        f1["XM11"] + f1["XM12"], f1["YM11"] + f1["YM12"], d)
+        f1["XM11"] + f1["XM12"], f1["YM11"] + f1["YM12"], d, f1["ZM11"] + f1["ZM12"] if zm else None)
     se_j = (s20 * a_j**3)[..., None, None, None, None] * _m_tensor(
-        f2["XM11"] + f2["XM12"], f2["YM11"] + f2["YM12"], d)
+        f2["XM11"] + f2["XM12"], f2["YM11"] + f2["YM12"], d, f2["ZM11"] + f2["ZM12"] if zm else None)
     se = jnp.stack([se_i, se_j], axis=-5)
     return PairResistance(fu=fu, fe=fe, su=su, se=se)
+
+
+def pair_resistance(r, a_i, a_j, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4) -> PairResistance:
+    """Lubrication resistance blocks of the pairs (i, j).
+
+    Args:
+      r: (..., 3) x_j - x_i (minimum image, from the caller).
+      a_i, a_j: radii, broadcastable to r.shape[:-1].
+      eta: viscosity.
+      cutoff: gap cut-off in units of the mean radius (a_i + a_j)/2, in (0, 1]
+        (static); the blocks and their derivatives vanish at
+        s = cutoff (a_i + a_j)/2. Default 0.5.
+      taper: fraction of the cutoff over which the C1 smoothstep acts, (0, 1]
+        (static). Default 0.5: full singular forms for xi <= 0.25, tapered on
+        0.25 < xi < 0.5.
+      xi_floor: scaled gaps below it (and overlaps) are evaluated at it
+        (static). Default 1e-4, below the contact law's s > 0.2 hr ~ 1e-3.
+    Returns:
+      PairResistance(fu, fe, su, se), see the module docstring for the
+      conventions; singular (lubrication) terms only.
+    """
+    cutoff, taper, xi_floor = _check_options(cutoff, taper, xi_floor)
+    ps = _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor)
+    d, a_i, a_j, f1, f2 = ps
+    return assemble_blocks(d, a_i, a_j, f1, f2, eta)
 
 
 def _dot(a, b):

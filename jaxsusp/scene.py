@@ -106,7 +106,11 @@ class Scene:
       lubrication, contact, friction, far_field: physics flags (trace-time
         switches). friction requires contact.
       lubrication_cutoff: lubrication acts for gaps below this, in units of the
-        pair mean radius (a_i + a_j)/2 (0.5).
+        pair mean radius (a_i + a_j)/2 (0.5). With far_field, the FCM
+        correction (exact pair minus FCM's pair) acts below it and FCM alone
+        beyond: 1.0 keeps the squeeze resistance within 1 % of the exact one
+        up to gap 0.5 and 2.5 % up to 1; the default 0.5 leaves a 9 % dip at
+        gaps 0.4-0.5 (FCM's own pair is low there; tests/test_farfield.py).
       integrator: "implicit" (default: step with the contact springs treated by
         linearised backward Euler, stable at any stiffness), "euler" (explicit,
         step bounded by the contact stiffness) or "adaptive" (diffrax Tsit5).

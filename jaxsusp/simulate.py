@@ -265,7 +265,10 @@ def make_simulation(
     if far_field:
         from . import farfield as _farfield
 
-        ff = _farfield.far_field_model(radii_np, L, gmres_tol=cg_tol)
+        ff = _farfield.far_field_model(radii_np, L, gmres_tol=cg_tol, lubrication=lub, gap_cutoff=gap_cut_factor)
+        if lub:
+            # Lubrication minus FCM's own pair resistance (fcm_pair), same interface.
+            hydro = ff.near_field
     # ---- end far field ----
     fixed_dt = scene.dt
     # Dense (6N)^2 matrices only where they are small (N = 500: 144 MB).

@@ -8,6 +8,7 @@ jaxsusp.fcm.mobility (rigidity by its own stresslet CG) as an independent
 solution of the Schur-complement form (I + M R_corr) V = M b + V_shear.
 """
 import dataclasses
+import functools
 import math
 
 import jax
@@ -15,61 +16,190 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsusp import farfield, fcm, hydrodynamics, lubrication, neighbours, packing, simulate
+from jaxsusp import farfield, fcm, fcm_pair, hydrodynamics, lubrication, neighbours, packing, simulate
 from jaxsusp import solve as _solve
 from jaxsusp.scene import Scene
 
 PAIR_BOX = 10.0
+PAIR_DIR = np.array([0.6, 0.48, 0.64]) / np.linalg.norm([0.6, 0.48, 0.64])
+
+
+@functools.lru_cache(maxsize=None)
+def _pair_run(cutoff, correction=True):
+    """Two unit spheres at scaled gap ``gap`` along a generic direction d, box
+    L = 10, FCM + the scene correction (far_field_model(...).near_field) with the
+    lubrication cut-off ``cutoff`` (or FCM alone): forcing (2, 6) and shear
+    rate in, (V, info) out (one compilation each)."""
+    radii = jnp.ones(2)
+    ff = farfield.far_field_model(np.ones(2), PAIR_BOX, fcm_tol=1e-3, gmres_tol=1e-8, gap_cutoff=cutoff)
+    hydro = ff.near_field
+    d = jnp.asarray(PAIR_DIR)
+
+    @jax.jit
+    def run(gap, forcing, gammadot):
+        c = jnp.full(3, 0.5 * PAIR_BOX) + 0.123
+        x = jnp.stack([c - 0.5 * (2 + gap) * d, c + 0.5 * (2 + gap) * d])
+        if not correction:
+            drag = ff.drag
+            sol = ff.solve(x, 0.0, lambda v: drag * v, lambda r: r / drag, forcing, gammadot)
+            return sol.velocity, sol.info
+        geom = neighbours.pair_geometry(x / PAIR_BOX, radii, jnp.array([[0], [1]]), PAIR_BOX, 0.0, jnp.inf)
+        geom = geom._replace(mask=geom.mask & (geom.gap < cutoff))
+        nf = hydro.assemble(geom)
+        precond = _solve.block_jacobi(hydro.diagonal_blocks(nf))
+        sol = ff.solve(x, 0.0, lambda v: hydro.apply(nf, v), precond, forcing + gammadot * hydro.shear_forcing(nf),
+                       gammadot)
+        return sol.velocity, sol.info
+
+    return run
 
 
 @pytest.fixture(scope="module")
 def pair_solve():
-    """Two unit spheres at gap ``gap`` along a generic direction d, box L = 10:
-    forces (N, 6) and shear rate in, (V, S, info) out (one compilation)."""
-    radii = jnp.ones(2)
-    ff = farfield.far_field_model(np.ones(2), PAIR_BOX, fcm_tol=1e-3, gmres_tol=1e-8)
-    hydro = hydrodynamics.near_field_model(radii, lubrication=True, gap_cutoff=0.5)
-    d = jnp.array([0.6, 0.48, 0.64])
-    d = d / jnp.linalg.norm(d)
-
-    @jax.jit
-    def run(gap, unit_force, gammadot):
-        c = jnp.full(3, 0.5 * PAIR_BOX) + 0.123
-        x = jnp.stack([c - 0.5 * (2 + gap) * d, c + 0.5 * (2 + gap) * d])
-        geom = neighbours.pair_geometry(x / PAIR_BOX, radii, jnp.array([[0], [1]]), PAIR_BOX, 0.0, jnp.inf)
-        geom = geom._replace(mask=geom.mask & (geom.gap < 0.5))
-        nf = hydro.assemble(geom)
-        precond = _solve.block_jacobi(hydro.diagonal_blocks(nf))
-        forcing = unit_force * jnp.zeros((2, 6)).at[0, :3].set(d).at[1, :3].set(-d)
-        forcing = forcing + gammadot * hydro.shear_forcing(nf)
-        sol = ff.solve(x, 0.0, lambda v: hydro.apply(nf, v), precond, forcing, gammadot)
-        return sol.velocity, sol.info
-
-    return run, d
+    run = _pair_run(0.5)
+    d = jnp.asarray(PAIR_DIR)
+    return (lambda gap, unit_force, gammadot: run(
+        gap, unit_force * jnp.zeros((2, 6)).at[0, :3].set(d).at[1, :3].set(-d), gammadot)), d
 
 
-@pytest.mark.slow  # several FCM compilations: minutes on 2 cores
-def test_squeeze_resistance_against_exact_two_sphere_value(pair_solve):
-    """Total squeeze resistance (FCM + singular lubrication) vs exact X11A - X12A.
+def _squeeze_error(run, gap):
+    """FCM + correction squeeze resistance over the exact X11A - X12A, minus 1."""
+    d = jnp.asarray(PAIR_DIR)
+    v, info = run(gap, jnp.zeros((2, 6)).at[0, :3].set(d).at[1, :3].set(-d), 0.0)
+    assert bool(info.converged)
+    assert float(jnp.dot(v[1, :3], d)) == pytest.approx(-float(jnp.dot(v[0, :3], d)), rel=1e-3)
+    # Sphere 1 pushed by +F d, sphere 2 by -F d: F = 6 pi eta a (X11A - X12A) U.
+    value = 1.0 / (6 * math.pi * float(jnp.dot(v[0, :3], d)))
+    ex = lubrication.resistance_scalars(jnp.asarray(gap), 1.0)
+    return value / float(ex["XA11"] - ex["XA12"]) - 1.0
 
-    The correction adds only the singular terms c1/xi + c2 ln(1/xi); FCM's own
-    bounded pair resistance is not subtracted, so the total exceeds the exact
-    value by an O(1) amount (measured ~ +2.6 in 6 pi eta a units at small xi):
-    negligible against 1/(2 xi) near contact, 30-40 % at xi = 0.1-0.3 (the known
-    limit of this route; see farfield.py), and only FCM beyond the cut-off."""
-    run, d = pair_solve
-    for gap in (1e-3, 1e-2, 0.1, 0.3, 0.5, 1.0):
-        v, info = run(gap, 1.0, 0.0)
-        assert bool(info.converged)
-        # Sphere 1 pushed by +F d, sphere 2 by -F d: F = 6 pi eta a (X11A - X12A) U.
-        value = 1.0 / (6 * math.pi * float(jnp.dot(v[0, :3], d)))
-        ex = lubrication.resistance_scalars(jnp.asarray(gap), 1.0)
-        exact = float(ex["XA11"] - ex["XA12"])
-        assert float(jnp.dot(v[1, :3], d)) == pytest.approx(-float(jnp.dot(v[0, :3], d)), rel=1e-3)
-        assert abs(value - exact) < 3.0, (gap, value, exact)  # the singular part is all there
-        assert 0.85 < value / exact < 1.45, (gap, value, exact)
-        if gap <= 1e-2 or gap >= 0.5:
-            assert value / exact == pytest.approx(1.0, abs=0.1), (gap, value, exact)
+
+def test_squeeze_resistance_against_exact_two_sphere_value():
+    """Total squeeze resistance (FCM + correction R_exact - R_FCM) vs the exact
+    X11A - X12A, gaps 1e-3 to 1 (before this correction, with the singular terms
+    alone: +5 % at xi = 1e-2, +30 % at 0.1, +39 % at 0.2, +35 % at 0.3).
+    Full correction below the taper: exact to the FCM grid and images (< 0.6 %
+    measured -0.01 % at 1e-3, -0.3 % at 0.2). In the taper and beyond the
+    cut-off the pair is partly or wholly FCM's, whose own squeeze resistance is
+    8.5 % low at xi = 0.5 and 1.7 % at xi = 1 (unbounded): with the scene's
+    default cut-off 0.5 the error reaches -9 % at xi = 0.4-0.5, with cut-off 1
+    it stays under 1 % to xi = 0.5 and 2.5 % to xi = 1 (L = 10 images included)."""
+    run = _pair_run(0.5)
+    for gap in (1e-3, 1e-2, 0.1, 0.2):
+        assert abs(_squeeze_error(run, gap)) < 6e-3, gap
+    for gap in (0.3, 0.4, 0.5, 1.0):
+        assert abs(_squeeze_error(run, gap)) < 0.1, gap
+    run = _pair_run(1.0)
+    for gap in (1e-3, 1e-2, 0.1, 0.3, 0.5):
+        assert abs(_squeeze_error(run, gap)) < 1e-2, gap
+    for gap in (0.7, 1.0):
+        assert abs(_squeeze_error(run, gap)) < 3e-2, gap
+
+
+def _fcm_unbounded_rigid_mobility(gap):
+    """FCM's own rigid pair mobility (F, T) -> (U, Omega) in unbounded fluid (12, 12)."""
+    m = fcm_pair.pair_grand_mobility((2.0 + gap) * PAIR_DIR, 1.0, 1.0)
+    v = np.r_[0:6, 11:17]
+    e = np.r_[6:11, 17:22]
+    return m[np.ix_(v, v)] - m[np.ix_(v, e)] @ np.linalg.solve(m[np.ix_(e, e)], m[np.ix_(e, v)])
+
+
+def test_shear_and_rotation_modes_against_exact_two_sphere_mobility():
+    """Opposite forces across and along the line of centres, equal and opposite
+    torques (the Y^A, Y^B, Y^C and X^C combinations): FCM + correction against
+    the exact two-sphere mobility (inverse of the exact 12 x 12 resistance,
+    lubrication.resistance_scalars). The periodic images of L = 10 (1-3 % here,
+    scaling as L^-3) are put into the reference as a resistance: FCM's own
+    periodic rigid pair resistance (FCM alone on the grid, inverted) minus its
+    unbounded one (fcm_pair), added to the exact resistance. Singular terms
+    alone (before): 4-17 % (against the plain exact mobility). This checks the
+    wiring (total = periodic FCM + R_exact - R_FCM_unbounded, with fcm_pair's
+    FCM pair consistent with the grid); the squeeze test above is the direct
+    comparison with the exact values."""
+    run, fcm_only = _pair_run(1.0), _pair_run(1.0, correction=False)
+    d = PAIR_DIR
+    e1 = np.cross(d, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    patterns = {"squeeze": np.r_[d, 0, 0, 0, -d, 0, 0, 0], "shear": np.r_[e1, 0, 0, 0, -e1, 0, 0, 0],
+                "rotate_same": np.r_[0, 0, 0, e1, 0, 0, 0, e1], "rotate_opposite": np.r_[0, 0, 0, e1, 0, 0, 0, -e1],
+                "twist": np.r_[0, 0, 0, d, 0, 0, 0, -d]}
+    for gap in (1e-3, 0.05, 0.3, 0.7):
+        ex = lubrication.resistance_scalars(jnp.asarray([gap]), 1.0)
+        r_exact = np.asarray(fcm_pair.blocks_from_scalars(jnp.asarray(d)[None], jnp.ones(1), jnp.ones(1), ex, ex).fu[0])
+        # FCM alone, periodic (12 unit forcings) and unbounded: image resistance
+        m_periodic = np.stack([np.asarray(fcm_only(gap, jnp.asarray(c.reshape(2, 6)), 0.0)[0]).ravel()
+                               for c in np.eye(12)], axis=1)
+        images = np.linalg.inv(0.5 * (m_periodic + m_periodic.T)) - np.linalg.inv(_fcm_unbounded_rigid_mobility(gap))
+        for name, p in patterns.items():
+            v, info = run(gap, jnp.asarray(p.reshape(2, 6)), 0.0)
+            assert bool(info.converged)
+            reference = np.linalg.solve(r_exact + images, p)
+            err = np.linalg.norm(np.asarray(v).ravel() - reference) / np.linalg.norm(reference)
+            # below the taper: identical up to solver and grid tolerances; at 0.7 the taper
+            assert err < (1e-4 if gap < 0.5 else 2e-2), (gap, name, err)
+
+
+def test_correction_is_exact_minus_fcm_pair_resistance():
+    """Isolated pair in unbounded fluid, bidisperse (lam = 0.5, 1, 2): FCM's own
+    grand resistance (fcm_pair) + the tabulated, interpolated correction blocks
+    = the exact two-sphere blocks below the taper (all of fu, fe, su, se), and
+    FCM + w (exact - FCM) in the taper; zero correction beyond the cut-off."""
+    corr = fcm_pair.fcm_correction((1.0, 0.5), cutoff=0.5)
+    d = np.array([0.36, -0.48, 0.8])
+    basis = fcm_pair.BASIS5
+    iv = np.r_[0:6, 11:17]
+    ie = (np.r_[6:11], np.r_[17:22])
+    for a_i, a_j in ((1.0, 1.0), (1.0, 0.5), (0.5, 1.0)):
+        for xi in (1e-3, 0.03, 0.2, 0.37, 0.6):
+            r = (a_i + a_j) * (1 + 0.5 * xi)
+            res = fcm_pair.pair_grand_resistance(r * d, a_i, a_j)
+            fcm_blocks = dict(
+                fu=res[np.ix_(iv, iv)],
+                fe=-sum(np.einsum("km,mij->kij", res[np.ix_(iv, e)], basis) for e in ie),
+                su=np.stack([-np.einsum("mjk,mi->jki", basis, res[np.ix_(e, iv)]) for e in ie]),
+                se=np.stack([sum(np.einsum("mij,mn,nkl->ijkl", basis, res[np.ix_(ea, eb)], basis) for eb in ie)
+                             for ea in ie]))
+            ex1 = lubrication.resistance_scalars(jnp.asarray([xi]), a_j / a_i)
+            ex2 = lubrication.resistance_scalars(jnp.asarray([xi]), a_i / a_j)
+            exact = fcm_pair.blocks_from_scalars(jnp.asarray(d)[None], jnp.asarray([a_i]), jnp.asarray([a_j]), ex1, ex2)
+            got = corr.pair_resistance(jnp.asarray(r * d), a_i, a_j)
+            w = float(lubrication.taper_weight(xi, 0.5, 0.5))
+            for name in ("fu", "fe", "su", "se"):
+                target = w * (np.asarray(getattr(exact, name))[0] - fcm_blocks[name])
+                scale = np.abs(np.asarray(getattr(exact, name))).max()
+                assert np.abs(np.asarray(getattr(got, name)) - target).max() < 1e-5 * scale, (a_i, a_j, xi, name)
+
+
+def test_correction_is_finite_and_differentiable_at_cutoff_and_contact():
+    """Values and jvp finite at the smallest gaps, overlaps, r = 0, and across the
+    cut-off (continuous, zero beyond); drag + correction positive definite."""
+    corr = fcm_pair.fcm_correction((1.0, 0.6), cutoff=0.5)
+    d = jnp.array([0.36, -0.48, 0.8])
+
+    def total(s, a_j):
+        pr = corr.pair_resistance((1.0 + a_j + s) * d, 1.0, a_j)
+        return jnp.sum(pr.fu) + jnp.sum(pr.fe) + jnp.sum(pr.su) + jnp.sum(pr.se)
+
+    for a_j in (1.0, 0.6):
+        abar = 0.5 * (1.0 + a_j)
+        for s in (-0.3, -1e-6, 0.0, 1e-5 * abar, 1e-4 * abar, 1e-3 * abar, 0.2 * abar,
+                  0.5 * abar - 1e-9, 0.5 * abar, 0.5 * abar + 1e-9, 2.0):
+            val, tan = jax.jvp(lambda s_: total(s_, a_j), (jnp.asarray(s),), (jnp.asarray(1.0),))
+            assert np.isfinite(float(val)) and np.isfinite(float(tan)), (a_j, s)
+            if s >= 0.5 * abar:
+                assert float(val) == 0.0 and float(tan) == 0.0
+        near = jax.jvp(lambda s_: total(s_, a_j), (jnp.asarray(0.5 * abar - 1e-7),), (jnp.asarray(1.0),))
+        assert abs(float(near[0])) < 1e-8 and abs(float(near[1])) < 1e-3  # C1: both -> 0
+    zero = corr.pair_resistance(jnp.zeros(3), 1.0, 1.0)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in zero)
+    grad = jax.grad(lambda r: jnp.sum(corr.pair_resistance(r, 1.0, 0.6).fu))(jnp.zeros(3))
+    assert np.all(np.isfinite(np.asarray(grad)))
+    xi = np.geomspace(1e-4, 0.5, 60)
+    for a_j in (1.0, 0.6):
+        fu = np.asarray(corr.pair_resistance(jnp.asarray((1.0 + a_j) * (1 + 0.5 * xi)[:, None] * np.asarray(d)),
+                                             1.0, a_j).fu)
+        drag = np.diag([6 * math.pi] * 3 + [8 * math.pi] * 3 + [6 * math.pi * a_j] * 3 + [8 * math.pi * a_j**3] * 3)
+        assert np.linalg.eigvalsh(fu + drag).min() > 0.9 * np.diag(drag).min()
 
 
 @pytest.mark.slow  # several FCM compilations: minutes on 2 cores
@@ -124,9 +254,10 @@ def test_coupled_solve_balances_forces_and_matches_fcm_mobility(rate_run):
     radii = jnp.asarray(sim.radii)
     x = neighbours.to_cartesian(state.u, L, state.offset)
     geom = ev.geom
-    hydro = hydrodynamics.near_field_model(radii, gap_cutoff=SCENE.lubrication_cutoff)
+    model = farfield.far_field_model(sim.radii, L, gap_cutoff=SCENE.lubrication_cutoff)
+    hydro = model.near_field  # the correction blocks the scene's solve used
     nf = hydro.assemble(geom)
-    drag = farfield.far_field_model(sim.radii, L).drag
+    drag = model.drag
     f_lub = -(hydro.apply(nf, ev.v) - drag * ev.v) + hydro.shear_forcing(nf)
     assert int(ev.info["n_contacts"]) == 0  # so the forcing is lubrication only
     solver = fcm.fcm_solver(L, radii_kinds=tuple(np.unique(sim.radii)), tol=1e-3, stresslet_tol=1e-9)
@@ -134,20 +265,27 @@ def test_coupled_solve_balances_forces_and_matches_fcm_mobility(rate_run):
     v_check = jnp.concatenate([res.velocity - x @ fcm.simple_shear_gradient(1.0).T,
                                res.angular_velocity - hydrodynamics.OMEGA_HAT], axis=1)
     assert float(jnp.linalg.norm(v_check - ev.v) / jnp.linalg.norm(ev.v)) < 1e-4
-    s_h = res.stresslet + hydro.stresslets(nf, ev.v, 1.0) - farfield.far_field_model(sim.radii, L).einstein
+    s_h = res.stresslet + hydro.stresslets(nf, ev.v, 1.0) - model.einstein
     assert 1.0 + float(jnp.sum(s_h[:, 0, 1])) / L**3 == pytest.approx(float(ev.obs["eta_hydro"]), rel=1e-4)
 
 
 @pytest.mark.slow  # several FCM compilations: minutes on 2 cores
-def test_far_field_raises_the_hydrodynamic_viscosity(rate_run):
-    """Same configuration, phi = 0.3: far field on gives a higher eta_hydro than
-    lubrication + drag alone, by a sensible amount (the far field adds the
-    many-body dilute part, ~ 2.5 phi + O(phi^2) that drag alone misses in part)."""
+def test_far_field_viscosity_is_near_the_pairwise_model_and_above_einstein(rate_run):
+    """Same configuration, phi = 0.3: the far-field scene's eta_hydro lies above
+    the dilute Einstein value 1 + 2.5 phi (pair interactions only add
+    dissipation) and within 15 % of the near-field scene's (drag + singular
+    lubrication): below the cut-off both have the same singular pair terms, the
+    far field adds the exact regular remainder and the many-body interactions.
+    Measured: ratio 0.97 here (N = 20); 0.98 and 1.03 for two N = 60 packings
+    with the default cut-off 0.5 (0.87 and 0.90 with cut-off 1, where the near
+    field's singular forms are used further out)."""
     sim, state, ev = rate_run
     near = simulate.make_simulation(SCENE.replace(far_field=False))
     ev_near = near.evaluate(near.init(state.u), near.params)
-    ratio = float(ev.obs["eta_hydro"]) / float(ev_near.obs["eta_hydro"])
-    assert 1.02 < ratio < 1.6, ratio
+    eta_far = float(ev.obs["eta_hydro"])
+    assert eta_far > 1 + 2.5 * SCENE.phi
+    ratio = eta_far / float(ev_near.obs["eta_hydro"])
+    assert 0.85 < ratio < 1.15, ratio
 
 
 @pytest.mark.slow  # several FCM compilations: minutes on 2 cores

@@ -64,15 +64,10 @@ def _traceless_symmetric(m):
 
 
 def _basis5():
-    """Orthonormal basis (5, 3, 3) of symmetric traceless matrices."""
-    out = []
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        m = np.zeros((3, 3))
-        m[i, j] = m[j, i] = 1.0 / math.sqrt(2.0)
-        out.append(m)
-    out.append(np.diag([1.0, -1.0, 0.0]) / math.sqrt(2.0))
-    out.append(np.diag([1.0, 1.0, -2.0]) / math.sqrt(6.0))
-    return np.array(out)
+    """Orthonormal basis (5, 3, 3) of symmetric traceless matrices (jaxsusp.fcm_pair's)."""
+    from jaxsusp.fcm_pair import BASIS5
+
+    return BASIS5
 
 
 # ----------------------------------------------------------------------------
@@ -672,3 +667,142 @@ def test_bad_input_raises_value_error():
         fcm.fcm_solver(4.0, 12, radii_kinds=(1.4,), tol=1e-10)
     with pytest.raises(ValueError, match="positive"):
         fcm.grid_for_accuracy(0.0, 10.0)
+
+
+# ----------------------------------------------------------------------------
+# FCM's own pair in unbounded fluid (jaxsusp.fcm_pair), the part of the pair
+# resistance that the FCM scene's lubrication correction subtracts (issue 4)
+# ----------------------------------------------------------------------------
+def _fourier_stokeslet(x, tau2):
+    """Reference 4: G from its 1-D radial Fourier integral (no closed form used):
+    G = (1/2 pi^2) int exp(-k^2 tau2/2) [(j0 - j1/kr) delta + j2 e e] dk (eta = 1)."""
+    from scipy.integrate import quad
+    from scipy.special import spherical_jn
+
+    r = float(np.linalg.norm(x))
+    e = np.asarray(x) / r
+    upper = 12.0 / math.sqrt(tau2)
+
+    def integral(fn):
+        return quad(lambda k: math.exp(-0.5 * k * k * tau2) * fn(k * r), 0.0, upper,
+                    limit=400, epsabs=1e-13, epsrel=1e-12)[0]
+
+    iso = integral(lambda q: spherical_jn(0, q) - spherical_jn(1, q) / q)
+    aniso = integral(lambda q: spherical_jn(2, q))
+    return (iso * np.eye(3) + aniso * np.outer(e, e)) / (2.0 * math.pi**2)
+
+
+def test_unbounded_pair_kernel_matches_autodiff_and_fourier_integral():
+    """fcm_pair.regularised_stokeslet (closed-form radial derivatives) against
+    automatic differentiation of Reference 2 and the radial Fourier integral."""
+    from jaxsusp import fcm_pair
+
+    for x, tau2 in ((np.array([0.7, -1.1, 1.9]), 0.55), (np.array([2.2, 0.3, 0.1]), 0.318),
+                    (np.array([0.0, 0.0, 2.01]), 0.42)):
+        g, dg, ddg = fcm_pair.regularised_stokeslet(x, tau2)
+        xj = jnp.asarray(x)
+        np.testing.assert_allclose(g, _regularised_stokeslet_jit(xj, tau2), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(dg, _d_stokeslet(xj, tau2), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(ddg, np.swapaxes(np.asarray(_dd_stokeslet(xj, tau2)), 2, 3),
+                                   rtol=0, atol=1e-15)
+        np.testing.assert_allclose(g, _fourier_stokeslet(x, tau2), rtol=0, atol=1e-10)
+
+
+def test_unbounded_pair_self_and_far_field_limits():
+    """Self limit: for equal spheres the cross block at r -> 0 is the FCM self
+    mobility (same Gaussians), 1/(6 pi a), 1/(8 pi a^3), 3/(20 pi a^3) on the
+    diagonal, no self coupling (Richardson extrapolation in r^2 of the even
+    part of the closed form). Far field: Oseen + sigma-regularised Rotne-Prager term
+    (sigma_1^2 + sigma_2^2)(I - 3ee)/(8 pi r^3) (a^2/3 -> a^2/pi), the rotlet
+    couplings T x r/(8 pi r^3) and (3ee - I)/(16 pi r^3)."""
+    from jaxsusp import fcm_pair
+
+    a = 1.3
+    x = np.array([0.3, -0.4, 0.5]) / math.sqrt(0.5)
+    # even part in r (the odd couplings are O(r)), extrapolated in r^2
+    near = [0.5 * (fcm_pair._cross_block(h * x, a, a, 1.0) + fcm_pair._cross_block(-h * x, a, a, 1.0))
+            for h in (0.1, 0.2)]
+    limit = (4.0 * near[0] - near[1]) / 3.0
+    self_block = fcm_pair._self_block(a, 1.0)
+    np.testing.assert_allclose(limit, self_block, rtol=0, atol=2e-4 * np.max(self_block))
+    assert self_block[0, 0] == pytest.approx(1 / (6 * math.pi * a))
+    assert self_block[3, 3] == pytest.approx(1 / (8 * math.pi * a**3))
+    assert self_block[6, 6] == pytest.approx(3 / (20 * math.pi * a**3))
+
+    a1, a2 = 1.0, 0.6
+    e = np.array([0.36, -0.48, 0.8])
+    for r in (15.0, 30.0):
+        m = fcm_pair.pair_grand_mobility(r * e, a1, a2)
+        x = -r * e                                            # x1 - x2, block (1, 2)
+        ee = np.outer(e, e)
+        sig2 = (a1**2 + a2**2) / math.pi
+        oseen = ((np.eye(3) + ee) / r + sig2 * (np.eye(3) - 3 * ee) / r**3) / (8 * math.pi)
+        np.testing.assert_allclose(m[0:3, 11:14], oseen, rtol=0, atol=1e-12)
+        ut = np.einsum("akc,c->ak", _EPS, x) / (8 * math.pi * r**3)   # U1 = T2 x x/(8 pi r^3)
+        np.testing.assert_allclose(m[0:3, 14:17], ut, rtol=0, atol=1e-12)
+        om = (3 * ee - np.eye(3)) / (16 * math.pi * r**3)
+        np.testing.assert_allclose(m[3:6, 14:17], om, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m, m.T, rtol=0, atol=1e-15)
+
+
+def test_unbounded_pair_resistance_tends_to_exact_two_sphere_functions():
+    """All 22 scalar functions of FCM's pair resistance (signs, normalisation,
+    conventions of jaxsusp.lubrication) approach the exact ones far apart, and
+    differ near contact (bounded: no lubrication singularity)."""
+    from jaxsusp import fcm_pair, lubrication
+
+    for lam in (1.0, 0.5, 2.0):
+        xi = np.array([20.0, 1e-3])
+        f = fcm_pair.fcm_pair_scalars(xi, lam)
+        ex = lubrication.resistance_scalars(jnp.asarray(xi), lam)
+        for key in lubrication.SCALAR_NAMES:
+            far_f, far_e = f[key][0], float(ex[key][0])
+            scale = 1.0 if key[-2:] == "11" and key[0] != "Y" or key in ("YA11", "YC11", "YM11") else abs(far_e)
+            assert abs(far_f - far_e) < 0.05 * scale + 1e-9, (lam, key, far_f, far_e)
+        assert f["XA11"][1] - f["XA12"][1] < 0.02 * float(ex["XA11"][1] - ex["XA12"][1])
+
+
+def test_unbounded_pair_mobility_matches_periodic_grid_with_images_removed():
+    """The 22 x 22 FCM pair grand mobility of jaxsusp.fcm_pair against the
+    periodic FCM grid solver (jaxsusp.fcm). The images change the pair block
+    (1, 2) by the change of the self block (1, 1) (the periodic self part,
+    removed) plus a remainder O(r^2/L^3) (O(r/L^3) in the dipole couplings),
+    measured to scale as L^-3 and removed by Richardson extrapolation from
+    L = 16 and 24; what is left is the grid error and O(L^-5)."""
+    from jaxsusp import fcm_pair
+
+    a = 1.0
+    e = np.array([0.36, -0.48, 0.8])
+    basis = _basis5()
+    rows = (slice(0, 3), slice(3, 6), slice(6, 11))
+
+    def pair_block(box_length, r):
+        solver = fcm.fcm_solver(box_length, None, radii_kinds=(a,), tol=1e-5)
+        centre = np.full(3, 0.5 * box_length) + np.array([0.11, 0.23, 0.07])
+        y = jnp.asarray(np.stack([centre - 0.5 * r * e, centre + 0.5 * r * e]))
+
+        def column(c):
+            f = jnp.stack([c[0:3], c[11:14]])
+            t = jnp.stack([c[3:6], c[14:17]])
+            s = jnp.stack([jnp.einsum("m,mij->ij", c[6:11], basis), jnp.einsum("m,mij->ij", c[17:22], basis)])
+            u, om, strain = solver.apply(y, jnp.full(2, a), f, t, s, 0.0)
+            me = -jnp.einsum("mij,nij->nm", basis, strain)
+            return jnp.concatenate([u[0], om[0], me[0], u[1], om[1], me[1]])
+
+        grid = np.asarray(jax.vmap(column)(jnp.asarray(np.eye(22)))).T
+        np.testing.assert_allclose(grid, grid.T, rtol=0, atol=1e-15)
+        images = grid[:11, :11] - fcm_pair._self_block(a, 1.0)
+        return grid[:11, 11:] - images, grid[:11, 11:]
+
+    for r in (2.2, 3.0):
+        unbounded = fcm_pair.pair_grand_mobility(r * e, a, a)[:11, 11:]
+        (p16, raw16), (p24, _) = pair_block(16.0, r), pair_block(24.0, r)
+        extrapolated = (24.0**3 * p24 - 16.0**3 * p16) / (24.0**3 - 16.0**3)
+        for i in rows:
+            for j in rows:
+                scale = np.abs(unbounded[i, j]).max()
+                err16 = np.abs(p16[i, j] - unbounded[i, j]).max() / scale
+                err = np.abs(extrapolated[i, j] - unbounded[i, j]).max() / scale
+                assert err < 2e-3 and err < 0.35 * err16 + 2e-4, (r, i, j, err, err16)
+        # the raw pair block is far off: the self-part removal is what makes this a check
+        assert np.abs(raw16 - unbounded)[:3, :3].max() > 0.2 * np.abs(unbounded[:3, :3]).max()
