@@ -468,7 +468,8 @@ def make_simulation(
         return Evaluation(v, gammadot, cf_eff, geom, slots, obs, info)
 
     def gap_bound(geom, v, gammadot, p):
-        """Time for the fastest closing pair to use gap_fraction of its room to the wall.
+        """Time for the fastest closing pair to use gap_fraction of its room to the wall
+        (gap - 0.2 hr; without contacts the gap; no bound for free spheres).
 
         Every listed pair counts, not only those in range: an open pair must not
         jump across the asperity layer in one step."""
@@ -477,7 +478,15 @@ def make_simulation(
         closing = -jnp.sum(du * geom.n, -1)
         # The floor lets a pair resting on the wall move at all; it is kept far
         # below the wall's scale (the wall force is 1e6 Lc at 1e-4 hr from it).
-        room = jnp.maximum(geom.gap - 0.2 * p.hr, 1e-4 * p.hr)
+        # Without contacts there is no wall: the room is the gap itself down to
+        # lubrication's floor xi = 1e-4 (below it the resistance is frozen, and
+        # resolving the approach further buys nothing).
+        if has_contact:
+            room = jnp.maximum(geom.gap - 0.2 * p.hr, 1e-4 * p.hr)
+        elif lub:
+            room = jnp.maximum(geom.gap, 1e-4 * 0.5 * (geom.a_i + geom.a_j))
+        else:  # free spheres (drag only): no force depends on the gaps
+            return jnp.asarray(jnp.inf)
         near = (geom.i != geom.j) & (closing > 0)
         return jnp.min(jnp.where(near, gap_fraction * room / jnp.where(near, closing, 1.0), jnp.inf))
 

@@ -251,3 +251,22 @@ def test_weak_wall_at_high_rate_holds_by_step_rejection():
         gmin = min(gmin, float(cs.min_gap_over_hr))
     assert rejected > 0, "the case no longer exercises step rejection"
     assert 0.2 <= gmin < 0.21, gmin
+
+
+def test_gap_bound_follows_the_physics_present():
+    """The automatic step's gap bound: free spheres (no lubrication, no contact)
+    have none, so only max_strain_step (2e-3) sets the step; with lubrication but
+    no contact the room is the gap itself (no 0.2 hr wall), so the step stays
+    near max_strain_step and no gap closes."""
+    base = dict(phi=0.45, n_particles=40, reduced_shear_rate=1.0, contact=False, friction=False, mu=None)
+    free = Scene(**base, lubrication=False)
+    sim = make_simulation(free)
+    x, _ = random_packing(free)
+    _, cs = sim.advance(sim.init(x / free.box_length), sim.params, 0.02)
+    assert int(cs.steps) == 10
+    lub = Scene(**base)
+    sim = make_simulation(lub)
+    st = sim.init(x / lub.box_length)
+    _, cs = sim.advance(st, sim.params, 0.1)
+    assert bool(cs.finite) and float(cs.min_gap_over_hr) > 0
+    assert int(cs.steps) < 150, int(cs.steps)
