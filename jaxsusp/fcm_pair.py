@@ -82,6 +82,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.interpolate import CubicSpline as _CubicSpline
 from scipy.special import erf as _erf
 
 from . import lubrication as _lub
@@ -93,7 +94,6 @@ __all__ = [
     "pair_grand_resistance",
     "fcm_pair_scalars",
     "correction_scalars",
-    "blocks_from_scalars",
     "FCMCorrection",
     "fcm_correction",
 ]
@@ -298,37 +298,14 @@ def correction_scalars(xi, lam):
 
 
 # ---------------------------------------------------------------------------
-# Blocks from scalar functions (any scalars, lubrication's conventions)
-# ---------------------------------------------------------------------------
-
-def blocks_from_scalars(d, a_i, a_j, f1, f2, eta=1.0) -> _lub.PairResistance:
-    """Pair blocks from all 22 scalar functions (the Z^M term included):
-    lubrication.assemble_blocks, the assembly of lubrication.pair_resistance."""
-    return _lub.assemble_blocks(d, a_i, a_j, f1, f2, eta)
-
-
-# ---------------------------------------------------------------------------
 # Tabulated correction (build time) and its jit evaluation
 # ---------------------------------------------------------------------------
 
 def _natural_spline(u, y):
-    """Natural cubic spline through (u, y) on a uniform grid: (n-1, 4, m) coefficients
+    """Natural cubic spline through (u, y) on a grid: (n-1, 4, m) coefficients
     c0 + c1 t + c2 t^2 + c3 t^3, t = u - u_k."""
-    n = u.size
-    h = u[1] - u[0]
-    # Second derivatives: tridiagonal system, natural ends.
-    a = np.zeros((n, n))
-    rhs = np.zeros((n,) + y.shape[1:])
-    a[0, 0] = a[-1, -1] = 1.0
-    for k in range(1, n - 1):
-        a[k, k - 1], a[k, k], a[k, k + 1] = h / 6.0, 2.0 * h / 3.0, h / 6.0
-        rhs[k] = (y[k + 1] - 2.0 * y[k] + y[k - 1]) / h
-    m2 = np.linalg.solve(a, rhs)
-    c0 = y[:-1]
-    c1 = (y[1:] - y[:-1]) / h - h * (2.0 * m2[:-1] + m2[1:]) / 6.0
-    c2 = 0.5 * m2[:-1]
-    c3 = (m2[1:] - m2[:-1]) / (6.0 * h)
-    return np.stack([c0, c1, c2, c3], axis=1)
+    c = _CubicSpline(u, y, bc_type="natural", axis=0).c  # (4, n-1, m), highest power first
+    return np.moveaxis(c[::-1], 0, 1)
 
 
 @functools.lru_cache(maxsize=32)
@@ -421,6 +398,6 @@ def fcm_correction(radii_kinds, cutoff=0.5, taper=0.5, xi_floor=1e-4, per_decade
     def pair_resistance(r, a_i, a_j, eta=1.0):
         d, a_i, a_j, xi = _lub.pair_gap(r, a_i, a_j)
         f1, f2 = scalars_pair(xi, a_i, a_j)
-        return blocks_from_scalars(d, a_i, a_j, f1, f2, eta)
+        return _lub.assemble_blocks(d, a_i, a_j, f1, f2, eta)
 
     return FCMCorrection(kinds, cutoff, taper, xi_floor, u0, h, coef, pair_resistance, scalars)

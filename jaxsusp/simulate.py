@@ -306,11 +306,13 @@ def make_simulation(
             cut = 2.0 * hr0
         return geom._replace(mask=geom.mask & (geom.gap < cut))
 
-    def evaluate(state, p, dt=None):
+    def evaluate(state, p, dt=None, listed=None):
         """One velocity solve. With ``dt`` (implicit step) the contact springs are
         linearised: forces at the end of the step F_c + dt dF/dt(V) enter the
-        balance, (R_FU + dt J^T k J) V = gammadot R_FE:E_hat + F_c + affine terms."""
-        geom, slots, range_overflow = _nb.pairs_in_range(geometry(state), range_capacity(state))
+        balance, (R_FU + dt J^T k J) V = gammadot R_FE:E_hat + F_c + affine terms.
+        ``listed``: geometry(state) of all listed pairs, if the caller has it."""
+        listed = geometry(state) if listed is None else listed
+        geom, slots, range_overflow = _nb.pairs_in_range(listed, range_capacity(state))
         implicit = dt is not None and has_contact
         if has_contact:
             y = state.y[jnp.minimum(slots, state.y.shape[0] - 1)]
@@ -570,7 +572,7 @@ def make_simulation(
         at large Gamma) the step is shrunk and solved again (at most
         max_rejections times). Returns (Evaluation, dt, rejections)."""
         if fixed_dt is not None:
-            return evaluate(state, p, dt), dt, jnp.zeros((), jnp.int32)
+            return evaluate(state, p, dt, geom_all), dt, jnp.zeros((), jnp.int32)
         factor = accept_fraction / gap_fraction
 
         def cond(c):
@@ -581,10 +583,10 @@ def make_simulation(
             ev, dt_, k, _ = c
             # gap_bound(ev) is the step that uses gap_fraction of the room at ev's velocities.
             dt_ = jnp.where(k == 0, dt_, jnp.minimum(gap_bound(geom_all, ev.v, ev.gammadot, p), 0.5 * dt_))
-            ev = evaluate(state, p, dt_)
+            ev = evaluate(state, p, dt_, geom_all)
             return ev, dt_, k + 1, dt_ <= factor * gap_bound(geom_all, ev.v, ev.gammadot, p)
 
-        blank = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda: evaluate(state, p, dt)))
+        blank = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda: evaluate(state, p, dt, geom_all)))
         ev, dt, k, _ = jax.lax.while_loop(cond, body, (blank, dt, jnp.zeros((), jnp.int32), jnp.zeros((), bool)))
         return ev, dt, k - 1
 
@@ -598,7 +600,7 @@ def make_simulation(
             # the last step of a chunk may then overshoot strain_end slightly.
             ev, dt, rejected = implicit_evaluation(state, p, dt, geom_all)
         else:
-            ev = evaluate(state, p)
+            ev = evaluate(state, p, listed=geom_all)
             dt = time_step(ev, p, geom_all)
             g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
             dt = jnp.minimum(dt, remaining_strain / g)

@@ -125,7 +125,7 @@ def test_shear_and_rotation_modes_against_exact_two_sphere_mobility():
                 "twist": np.r_[0, 0, 0, d, 0, 0, 0, -d]}
     for gap in (1e-3, 0.05, 0.3, 0.7):
         ex = lubrication.resistance_scalars(jnp.asarray([gap]), 1.0)
-        r_exact = np.asarray(fcm_pair.blocks_from_scalars(jnp.asarray(d)[None], jnp.ones(1), jnp.ones(1), ex, ex).fu[0])
+        r_exact = np.asarray(lubrication.assemble_blocks(jnp.asarray(d)[None], jnp.ones(1), jnp.ones(1), ex, ex).fu[0])
         # FCM alone, periodic (12 unit forcings) and unbounded: image resistance
         m_periodic = np.stack([np.asarray(fcm_only(gap, jnp.asarray(c.reshape(2, 6)), 0.0)[0]).ravel()
                                for c in np.eye(12)], axis=1)
@@ -161,7 +161,7 @@ def test_correction_is_exact_minus_fcm_pair_resistance():
                              for ea in ie]))
             ex1 = lubrication.resistance_scalars(jnp.asarray([xi]), a_j / a_i)
             ex2 = lubrication.resistance_scalars(jnp.asarray([xi]), a_i / a_j)
-            exact = fcm_pair.blocks_from_scalars(jnp.asarray(d)[None], jnp.asarray([a_i]), jnp.asarray([a_j]), ex1, ex2)
+            exact = lubrication.assemble_blocks(jnp.asarray(d)[None], jnp.asarray([a_i]), jnp.asarray([a_j]), ex1, ex2)
             got = corr.pair_resistance(jnp.asarray(r * d), a_i, a_j)
             w = float(lubrication.taper_weight(xi, 0.5, 0.5))
             for name in ("fu", "fe", "su", "se"):
