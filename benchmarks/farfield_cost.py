@@ -21,8 +21,29 @@ jax.config.update("jax_enable_x64", True)
 
 from _common import advance_to, write  # noqa: E402
 
-from jaxsusp import packing, simulate  # noqa: E402
+from jaxsusp import fcm, neighbours, packing, simulate  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
+
+
+def round_trip_ms(sim, state, repeats=20):
+    """One FCM round trip (spread, Stokes FFT, interpolate) on prebuilt windows at
+    the state's configuration, the unit of the far-field solve; best of 3 x repeats."""
+    solver = fcm.fcm_solver(sim.box_length, radii_kinds=tuple(np.unique(sim.radii)), tol=1e-3)
+    x = neighbours.to_cartesian(state.u, sim.box_length, state.offset)
+    radii = jax.numpy.asarray(sim.radii)
+    win = solver.windows(x, radii, state.offset)
+    rng = np.random.default_rng(0)
+    f, t = (jax.numpy.asarray(rng.normal(size=x.shape)) for _ in range(2))
+    s = jax.numpy.zeros((x.shape[0], 3, 3))
+    jax.block_until_ready(solver.apply_windows(win, f, t, s))
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            out = solver.apply_windows(win, f, t, s)
+        jax.block_until_ready(out)
+        best = min(best, (time.perf_counter() - t0) / repeats)
+    return 1e3 * best, solver.grid.n_grid, solver.grid.window
 
 
 def measure(scene, strain_warm, strain_run):
@@ -39,7 +60,9 @@ def measure(scene, strain_warm, strain_run):
     wall = time.perf_counter() - t0
     steps = int(cs.steps)
     ev = sim.evaluate(st2, sim.params)
+    trip = round_trip_ms(sim, st2) if scene.far_field else (0.0, 0, 0)
     return {
+        "round_trip_ms": trip[0], "n_grid": trip[1], "window": trip[2],
         "N": int(scene.n_particles), "phi": scene.phi, "far_field": scene.far_field,
         "box_length": float(scene.box_length),
         "strain": strain_run, "steps": steps, "ms_per_step": 1e3 * wall / max(steps, 1),
@@ -66,11 +89,15 @@ def main():
     for phi in ((0.3,) if args.quick else (0.3, 0.4, 0.5)):
         for ff in (False, True):
             visc.append(measure(Scene(phi, n_particles=60, far_field=ff, **base), 0.02, 0.1))
-    table = ["| N | phi | far field | ms/step | steps | GMRES/CG it. (end) | FFT trips/step (end) | first call s |",
-             "|---|---|---|---|---|---|---|---|"]
+    table = ["| N | phi | far field | ms/step | steps | GMRES/CG it. (max) | (end) | FFT trips/step (end) | "
+             "grid n, window P | ms/round trip | first call s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        grid = f"{r['n_grid']}, {r['window']}" if r["far_field"] else "-"
+        trip = f"{r['round_trip_ms']:.2f}" if r["far_field"] else "-"
         table.append(f"| {r['N']} | {r['phi']} | {r['far_field']} | {r['ms_per_step']:.1f} | {r['steps']} | "
-                     f"{r['iterations_end']} | {r['fft_round_trips_end']} | {r['first_call_s']:.1f} |")
+                     f"{r['iterations_max']} | {r['iterations_end']} | {r['fft_round_trips_end']} | {grid} | "
+                     f"{trip} | {r['first_call_s']:.1f} |")
     table += ["", "| phi | N | strain | far field | eta | eta_hydro | converged |", "|---|---|---|---|---|---|---|"]
     for r in visc:
         table.append(f"| {r['phi']} | {r['N']} | {r['strain']} | {r['far_field']} | {r['eta']:.3f} | "

@@ -145,7 +145,8 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
         x, its, cycles, inner, _ = carry
         r = b - matvec(x)
         beta = _norm(r)
-        basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(r / jnp.where(beta > 0, beta, 1.0))
+        q = r / jnp.where(beta > 0, beta, 1.0)
+        basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(q)
         zs = jnp.zeros((restart, n), b.dtype)
         hess = jnp.zeros((restart, restart), b.dtype)  # R factor after the Givens rotations
         cs = jnp.zeros(restart, b.dtype)
@@ -157,8 +158,11 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
             return (j < restart) & (jnp.abs(g[j]) > target)
 
         def body(c):
-            j, basis, zs, hess, cs, sn, g, inner = c
-            z, k = precondition(basis[j])
+            # q (= basis[j]) is carried rather than sliced out of the basis: a
+            # dynamic slice fused into the spreading would be re-indexed at
+            # every grid node (3x its cost).
+            j, q, basis, zs, hess, cs, sn, g, inner = c
+            z, k = precondition(q)
             w = matvec(z)
             mask = rows <= j
             coef = jnp.where(mask, basis @ w, 0.0)
@@ -167,7 +171,8 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
             w = w - coef2 @ basis
             h_next = _norm(w)
             col = (coef + coef2).at[j + 1].set(h_next)
-            basis = basis.at[j + 1].set(w / jnp.where(h_next > 0, h_next, 1.0))
+            q = w / jnp.where(h_next > 0, h_next, 1.0)
+            basis = basis.at[j + 1].set(q)
 
             def rotate(i, col):
                 a, bb = col[i], col[i + 1]
@@ -182,11 +187,11 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
             s_j = jnp.where(den > 0, bb / jnp.where(den > 0, den, 1.0), 0.0)
             col = col.at[j].set(den).at[j + 1].set(0.0)
             g = g.at[j + 1].set(-s_j * g[j]).at[j].set(c_j * g[j])
-            return (j + 1, basis, zs.at[j].set(z), hess.at[:, j].set(col[:restart]),
+            return (j + 1, q, basis, zs.at[j].set(z), hess.at[:, j].set(col[:restart]),
                     cs.at[j].set(c_j), sn.at[j].set(s_j), g, inner + k)
 
-        j, _, zs, hess, _, _, g, inner = jax.lax.while_loop(
-            cond, body, (jnp.zeros((), jnp.int32), basis, zs, hess, cs, sn, g, inner))
+        j, _, _, zs, hess, _, _, g, inner = jax.lax.while_loop(
+            cond, body, (jnp.zeros((), jnp.int32), q, basis, zs, hess, cs, sn, g, inner))
         active = jnp.arange(restart) < j
         tri = jnp.where(active[:, None] & active[None, :], hess, jnp.eye(restart, dtype=b.dtype))
         y = jax.scipy.linalg.solve_triangular(tri, jnp.where(active, g[:restart], 0.0), lower=False)
@@ -211,7 +216,7 @@ class FarFieldModel:
     einstein: (N, 3, 3) isolated-sphere stresslet per unit shear rate,
       (20/3) pi a^3 E_hat (the part of hydrodynamics.stresslets FCM already has).
     solve(positions, strain_offset, near_apply, near_precondition, forcing,
-          gammadot, v_guess=None) -> CoupledSolution, see its docstring.
+          gammadot, v_guess=None, s_guess=None) -> CoupledSolution, see its docstring.
     near_field: hydrodynamics.NearFieldModel whose pair blocks are the FCM
       correction R_exact_2body - R_FCM_2body (fcm_pair), tapered to zero at the
       cut-off; its assemble(geom), apply, diagonal_blocks, shear_forcing,
@@ -237,7 +242,7 @@ def far_field_model(
     gmres_tol: float = 1e-6,
     restart: int = 40,
     max_restarts: int = 10,
-    precondition_tol: float = 1e-3,
+    precondition_tol: float = 1e-1,
     precondition_maxiter: int = 200,
     lubrication: bool = True,
     gap_cutoff: float = 0.5,
@@ -256,7 +261,12 @@ def far_field_model(
       gmres_tol: relative residual target of (*).
       restart, max_restarts: GMRES Krylov dimension and cycle cap (static).
       precondition_tol, precondition_maxiter: inner near-field PCG of the
-        preconditioner (a loose tolerance is enough: flexible GMRES).
+        preconditioner. A loose tolerance is enough (flexible GMRES): 0.1 and
+        1e-3 give the same outer iterations (29 at N = 200, phi 0.4; 40 at
+        phi 0.52 with 75 contacts) at a third fewer inner ones.
+        precondition_maxiter = 0: block Jacobi alone, no inner PCG: 15 %
+        cheaper without contacts, 3x the outer iterations with implicit
+        contact springs (120 against 40 in the case above).
       lubrication: build the near-field correction (near_field, correction).
       gap_cutoff, taper, xi_floor: of the correction, as
         lubrication.pair_resistance (gap_cutoff in units of the pair's mean
@@ -280,7 +290,6 @@ def far_field_model(
                             jnp.repeat((8 * math.pi * a**3)[:, None], 3, 1)], axis=1)
     einstein_scale = (20.0 / 3.0) * math.pi * a**3
     einstein = einstein_scale[:, None, None] * E_HAT
-    apply_fcm = solver.apply
 
     def project(s):
         sym = 0.5 * (s + jnp.swapaxes(s, -1, -2))
@@ -292,7 +301,8 @@ def far_field_model(
     def join(v, s):
         return jnp.concatenate([v.reshape(-1), s.reshape(-1)])
 
-    def solve(positions, strain_offset, near_apply, near_precondition, forcing, gammadot, v_guess=None):
+    def solve(positions, strain_offset, near_apply, near_precondition, forcing, gammadot, v_guess=None,
+              s_guess=None):
         """Coupled velocity solve (*) at one configuration.
 
         Args:
@@ -305,16 +315,22 @@ def far_field_model(
             terms (forces/torques on the particles; no drag part).
           gammadot: shear rate of the ambient flow u = gammadot y e_x.
           v_guess: (N, 6) warm start of V (None: zero).
+          s_guess: (N, 3, 3) warm start of S (None: the isolated-sphere
+            stresslets gammadot (20/3) pi a^3 E_hat, the dilute solution); the
+            previous step's S saves about a third of the iterations.
         Returns:
           CoupledSolution(V, S_FCM, info).
         """
         e_inf = gammadot * E_HAT
+        # The Gaussian windows are built once: every iteration is then one
+        # scatter, one FFT round trip and one gather.
+        windows = solver.windows(positions, a, strain_offset)
 
         def correction(v):
             return near_apply(v) - drag * v
 
         def mobility(v6, s):
-            u, om, e = apply_fcm(positions, a, v6[:, :3], v6[:, 3:], s, strain_offset)
+            u, om, e = solver.apply_windows(windows, v6[:, :3], v6[:, 3:], s)
             return jnp.concatenate([u, om], axis=1), project(e)
 
         def matvec(x):
@@ -325,15 +341,18 @@ def far_field_model(
 
         def precondition(r):
             r_v, r_s = split(r)
-            z_v, info = _solve.pcg(near_apply, drag * r_v, near_precondition,
-                                   tol=precondition_tol, maxiter=precondition_maxiter)
-            return join(z_v, einstein_scale[:, None, None] * project(r_s)), info.iterations
+            if precondition_maxiter == 0:
+                z_v, its = near_precondition(drag * r_v), jnp.zeros((), jnp.int32)
+            else:
+                z_v, info = _solve.pcg(near_apply, drag * r_v, near_precondition,
+                                       tol=precondition_tol, maxiter=precondition_maxiter)
+                its = info.iterations
+            return join(z_v, einstein_scale[:, None, None] * project(r_s)), its
 
         w_b, e_b = mobility(forcing, jnp.zeros((n, 3, 3), forcing.dtype))
         rhs = join(w_b, project(e_inf[None] + e_b))
         v0 = jnp.zeros((n, 6), forcing.dtype) if v_guess is None else v_guess
-        # Isolated-sphere stresslets: the dilute solution, a good start.
-        x0 = join(v0, gammadot * einstein)
+        x0 = join(v0, gammadot * einstein if s_guess is None else s_guess)
         x, its, cycles, inner = fgmres(matvec, rhs, precondition, x0, gmres_tol, restart, max_restarts)
         rhs_norm = _norm(rhs)
         res = _norm(rhs - matvec(x)) / jnp.where(rhs_norm > 0, rhs_norm, 1.0)

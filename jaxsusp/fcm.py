@@ -40,7 +40,11 @@ taking the P nodes nearest the centre along each axis (per row j along x) with
 unwrapped indices, i.e. at their minimum image since P <= n, and wrapping the
 indices mod n to address the grid (node (i, j + n) is node (i, j) shifted by the
 lattice vector (s L, L, 0)). Spreading and interpolation touch P^3 nodes per
-particle, so one round trip costs O(N P^3 + n^3 log n).
+particle, so one round trip costs O(N P^3 + n^3 log n). The Gaussians of one
+configuration (FCMWindows: 4 N P^3 weights, 14 MB at N = 200, P = 13) are
+built once per solve and shared by all its round trips; spreading adds
+contiguous k slices (one scatter index per window row), interpolation is a
+gather and one batched contraction.
 
 Derivatives: everything is differentiable in positions, forces, torques, the
 ambient flow and the strain offset; the rigidity solve carries an implicit-
@@ -76,6 +80,7 @@ __all__ = [
     "FCMInfo",
     "FCMResult",
     "FCMSolver",
+    "FCMWindows",
     "monopole_width",
     "dipole_width",
     "fold_strain_offset",
@@ -138,6 +143,10 @@ def simple_shear_gradient(shear_rate):
 
 # Sheared-grid loss of resolution at |s| = 1/2 (see module docstring).
 _SHEAR_RESOLUTION_FACTOR = math.sqrt(1.25)
+
+# Spreading: updates (rows, P, 3) added at (row, k_start) of a (n^2, K, 3) grid.
+_SLICE_SCATTER = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(1, 2), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0, 1))
 
 
 def _smooth_size(n: int) -> int:
@@ -293,6 +302,11 @@ class FCMSolver(NamedTuple):
         Lees-Edwards images). torques may be None. stresslet_guess: warm start
         (e.g. the previous step's stresslets). Velocities include the ambient
         flow at the centres; U - G Y, Omega - Omega_inf are DESIGN.md's V.
+    windows(positions, radii, strain_offset) -> FCMWindows: the Gaussian
+        windows of one configuration (index and weights, N P^3 of each).
+    apply_windows(windows, forces, torques, stresslets) -> (U, Omega, E): apply
+        on prebuilt windows; an iterative solve at fixed positions builds the
+        windows once and pays only the round trips (scatter, FFT, gather).
     grid: the FCMGrid.
 
     Radii must lie in the FCMGrid.radius_range the solver was built for (the
@@ -305,6 +319,8 @@ class FCMSolver(NamedTuple):
     interpolate: Callable
     apply: Callable
     mobility: Callable
+    windows: Callable
+    apply_windows: Callable
     grid: FCMGrid
 
 
@@ -313,21 +329,34 @@ class FCMSolver(NamedTuple):
 # ----------------------------------------------------------------------------
 
 
-class _Stencil(NamedTuple):
-    """Per-particle Gaussian windows on the oblique grid (positions fixed).
+class FCMWindows(NamedTuple):
+    """Per-particle Gaussian windows on the oblique grid at fixed positions.
 
-    index (N, P, P, P) int32: flat grid index of node (dj, di, dk), row-major
-      over (i, j, k); the x index of a row depends on the row j (oblique grid).
-    rx (N, P, P), ry (N, P), rz (N, P): Cartesian offsets node - centre.
-    sigma, sigma_d (N,): monopole and dipole widths.
+    What every FFT round trip at one configuration shares: built once by
+    FCMSolver.windows and reused across the iterations of a solve.
+
+    index (N, P^3) int32: flat grid index of each window node, row-major over
+      (i, j, k); the nodes run over (dj, di, dk), the x index of a row
+      depending on the row j (oblique grid).
+    rows (N, P^2) int32: the (i, j) rows i n + j of the window, over (dj, di).
+    k_start (N,) int32: first k node of the window (mod n); along k a window is
+      P consecutive nodes, so spreading adds contiguous slices (one scatter
+      index per row instead of per node).
+    weights (N, 4, P^3): Delta_M and r_d Delta_D (d = x, y, z; r = node -
+      centre, Cartesian) at the nodes: spreading is
+      f_c = Delta_M F_c - sum_d r_d Delta_D G_cd / sigma_D^2, interpolation its
+      adjoint (U_c = h^3 sum Delta_M u_c, <d_d u_c> = h^3 sum r_d Delta_D u_c
+      / sigma_D^2).
+    dipole_width (N,): sigma_D.
+    strain: the (folded) strain offset s of the lattice.
     """
 
     index: jax.Array
-    rx: jax.Array
-    ry: jax.Array
-    rz: jax.Array
-    sigma: jax.Array
-    sigma_d: jax.Array
+    rows: jax.Array
+    k_start: jax.Array
+    weights: jax.Array
+    dipole_width: jax.Array
+    strain: jax.Array
 
 
 def _traceless_symmetric(x):
@@ -354,6 +383,7 @@ def _strain_scale(radii, forces, torques, e_inf, strain_rates, eta=1.0):
 def _make_operators(grid: FCMGrid):
     """The spreading, Stokes and interpolation operators of one grid (unjitted)."""
     n, h, p, eta = grid.n_grid, grid.h, grid.half_width, grid.viscosity
+    p_nodes = grid.window
     int_offsets = jnp.arange(-p, p + 1, dtype=jnp.int32)
     cell_volume = h**3  # the oblique cell has unit shear determinant
 
@@ -380,64 +410,75 @@ def _make_operators(grid: FCMGrid):
         # a node's weight on its neighbour.
         return jax.lax.optimization_barrier(jnp.floor(v + 0.5).astype(jnp.int32))
 
-    def stencil(positions, radii, s) -> _Stencil:
+    def windows(positions, radii, s) -> FCMWindows:
         x, y, z = positions[:, 0], positions[:, 1], positions[:, 2]
         j = nearest(y / h)[:, None] + int_offsets  # (N, P) rows
         k = nearest(z / h)[:, None] + int_offsets
         # Nearest node along x of each row j of the oblique grid.
         i = nearest(x[:, None] / h - s * j)[:, :, None] + int_offsets  # (N, Pj, Pi)
         fi, fj, fk = (v.astype(positions.dtype) for v in (i, j, k))
-        rx = (fi + s * fj[:, :, None]) * h - x[:, None, None]
-        ry = fj * h - y[:, None]
-        rz = fk * h - z[:, None]
+        rx = (fi + s * fj[:, :, None]) * h - x[:, None, None]  # (N, Pj, Pi)
+        ry = fj * h - y[:, None]  # (N, Pj)
+        rz = fk * h - z[:, None]  # (N, Pk)
         ii, jj, kk = jnp.mod(i, n), jnp.mod(j, n), jnp.mod(k, n)
         index = (ii[:, :, :, None] * n + jj[:, :, None, None]) * n + kk[:, None, None, :]
-        return _Stencil(index, rx, ry, rz, monopole_width(radii), dipole_width(radii))
 
-    def factors(st: _Stencil, width):
-        """Separable Gaussian factors: Delta = gx[j, i] gy[j] gz[k] (normalised).
+        def gaussian(width):
+            # Separable: Delta = gx[j, i] gy[j] gz[k] (normalised), (N, Pj, Pi, Pk).
+            w2 = 2.0 * width**2
+            gx = jnp.exp(-(rx**2) / w2[:, None, None])
+            gy = jnp.exp(-(ry**2) / w2[:, None]) * (math.pi * w2[:, None]) ** -1.5
+            gz = jnp.exp(-(rz**2) / w2[:, None])
+            return (gx * gy[:, :, None])[:, :, :, None] * gz[:, None, None, :]
 
-        gx (N, Pj, Pi) (the x offsets depend on the row j), gy (N, Pj), gz (N, Pk)."""
-        w2 = 2.0 * width**2
-        gx = jnp.exp(-(st.rx**2) / w2[:, None, None])
-        gy = jnp.exp(-(st.ry**2) / w2[:, None]) * (math.pi * w2[:, None]) ** -1.5
-        gz = jnp.exp(-(st.rz**2) / w2[:, None])
-        return gx, gy, gz
+        sigma_d = dipole_width(radii)
+        delta_m = gaussian(monopole_width(radii))
+        delta_d = gaussian(sigma_d)
+        shape = delta_m.shape
+        weights = jnp.stack([
+            delta_m,
+            delta_d * rx[:, :, :, None],
+            delta_d * ry[:, :, None, None],
+            delta_d * rz[:, None, None, :],
+        ], axis=1).reshape(shape[0], 4, -1)
+        rows = ii * n + jj[:, :, None]
+        # Materialised: fused into their consumers the Gaussians would be
+        # recomputed inside the scatter and the gather (2x the round trip).
+        return jax.lax.optimization_barrier(FCMWindows(
+            index.reshape(shape[0], -1), rows.reshape(shape[0], -1), kk[:, 0], weights,
+            sigma_d, s))
 
-    def spread_st(st: _Stencil, forces, torques, stresslets):
-        mx, my, mz = factors(st, st.sigma)
-        dx, dy, dz = factors(st, st.sigma_d)
+    def spread_w(win: FCMWindows, forces, torques, stresslets):
         g = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
-        # G . grad Delta_D = -(G r) Delta_D / sigma_D^2, r = node - centre.
-        a = -g / st.sigma_d[:, None, None] ** 2  # (N, c, d)
-        # One elementwise expression over (N, Pj, Pi, Pk, 3): XLA fuses it, so
-        # the only array written is the scatter's update operand.
-        delta_m = (mx * my[:, :, None])[:, :, :, None, None] * mz[:, None, None, :, None]
-        delta_d = (dx * dy[:, :, None])[:, :, :, None, None] * dz[:, None, None, :, None]
-        g_r = (st.rx[:, :, :, None, None] * a[:, None, None, None, :, 0]
-               + st.ry[:, :, None, None, None] * a[:, None, None, None, :, 1]
-               + st.rz[:, None, None, :, None] * a[:, None, None, None, :, 2])
-        values = delta_m * forces[:, None, None, None, :] + delta_d * g_r
-        field = jnp.zeros((n**3, 3), dtype=values.dtype)
-        field = field.at[st.index.reshape(-1)].add(values.reshape(-1, 3))
-        return field.T.reshape(3, n, n, n)
+        # The division ends the (N, 3, 3) chain in an op XLA counts as
+        # expensive, so it is computed once instead of being fused into the
+        # (N, P^3, 3) expression below and recomputed at every node.
+        g = g / win.dipole_width[:, None, None] ** 2
+        w = win.weights
+        # Written out rather than an einsum: XLA's CPU batched small matmul is
+        # ~4x slower than this fused elementwise expression.
+        values = (w[:, 0, :, None] * forces[:, None, :]
+                  - w[:, 1, :, None] * g[:, None, :, 0]
+                  - w[:, 2, :, None] * g[:, None, :, 1]
+                  - w[:, 3, :, None] * g[:, None, :, 2])  # (N, P^3, 3)
+        # The values are materialised first (fused into the scatter they are
+        # computed element by element), then added as (P, 3) slices along k of
+        # a k-padded grid whose overhang is folded back (periodic in k).
+        values = jax.lax.optimization_barrier(values).reshape(-1, p_nodes, 3)
+        starts = jnp.stack([win.rows.reshape(-1),
+                            jnp.repeat(win.k_start, win.rows.shape[1])], axis=-1)
+        padded = jax.lax.scatter_add(
+            jnp.zeros((n * n, n + p_nodes - 1, 3), dtype=values.dtype), starts, values,
+            _SLICE_SCATTER, indices_are_sorted=False, unique_indices=False,
+            mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+        field = padded[:, :n].at[:, : p_nodes - 1].add(padded[:, n:])
+        return jnp.moveaxis(field, -1, 0).reshape(3, n, n, n)
 
-    def interpolate_st(st: _Stencil, velocity_field):
-        u = velocity_field.reshape(3, n**3).T[st.index]  # (N, Pj, Pi, Pk, 3)
-        mx, my, mz = factors(st, st.sigma)
-        dx, dy, dz = factors(st, st.sigma_d)
-        # Separable moments: contract z, then x (row-dependent), then y, with
-        # the factors of Delta_M, Delta_D and r Delta_D stacked (index 0, 1, 2).
-        fz = jnp.stack([mz, dz, dz * st.rz], axis=-1)  # (N, Pk, 3)
-        fx = jnp.stack([mx, dx, dx * st.rx], axis=-1)  # (N, Pj, Pi, 3)
-        fy = jnp.stack([my, dy, dy * st.ry], axis=-1)  # (N, Pj, 3)
-        m = jnp.einsum("njikc,nkt->njitc", u, fz)
-        m = jnp.einsum("njitc,njis->njstc", m, fx)
-        m = cell_volume * jnp.einsum("njstc,njr->nrstc", m, fy)  # [y, x, z] factors
-        velocity = m[:, 0, 0, 0]
-        # <d_d u_c> = -int u_c d_d Delta_D = int u_c r_d Delta_D / sigma_D^2.
-        grad = jnp.stack([m[:, 1, 2, 1], m[:, 2, 1, 1], m[:, 1, 1, 2]], axis=1)
-        grad = grad / st.sigma_d[:, None, None] ** 2  # (N, d, c)
+    def interpolate_w(win: FCMWindows, velocity_field):
+        u = velocity_field.reshape(3, n**3).T[win.index]  # (N, P^3, 3)
+        m = cell_volume * jnp.einsum("ntw,nwc->ntc", win.weights, u)  # (N, 4, 3)
+        velocity = m[:, 0]
+        grad = m[:, 1:] / win.dipole_width[:, None, None] ** 2  # (N, d, c) = <d_d u_c>
         rotation = 0.5 * jnp.einsum("ijk,njk->ni", _EPS, grad)
         strain_rate = 0.5 * (grad + jnp.swapaxes(grad, 1, 2))
         return velocity, rotation, strain_rate
@@ -460,7 +501,7 @@ def _make_operators(grid: FCMGrid):
         ])
         return jnp.fft.irfftn(u_hat, s=(n, n, n), axes=(1, 2, 3))
 
-    return strain, stencil, spread_st, interpolate_st, stokes
+    return strain, windows, spread_w, interpolate_w, stokes
 
 
 def _pcg(matvec, b, precondition, rtol, atol, max_iterations):
@@ -559,43 +600,41 @@ def fcm_solver(
             f"looser tol")
     grid = FCMGrid(float(box_length), n_grid, half_width, float(viscosity),
                    (a_min, a_max), bool(fold_strain))
-    strain, stencil, spread_st, interpolate_st, stokes_s = _make_operators(grid)
+    strain, make_windows, spread_w, interpolate_w, stokes_s = _make_operators(grid)
     eta = grid.viscosity
 
+    def windows(positions, radii, strain_offset):
+        return make_windows(positions, radii, strain(strain_offset))
+
     def spread(positions, radii, forces, torques, stresslets, strain_offset):
-        s = strain(strain_offset)
-        return spread_st(stencil(positions, radii, s), forces, torques, stresslets)
+        return spread_w(windows(positions, radii, strain_offset), forces, torques, stresslets)
 
     def stokes(force_density, strain_offset):
         return stokes_s(force_density, strain(strain_offset))
 
     def interpolate(velocity_field, positions, radii, strain_offset):
-        s = strain(strain_offset)
-        return interpolate_st(stencil(positions, radii, s), velocity_field)
+        return interpolate_w(windows(positions, radii, strain_offset), velocity_field)
+
+    def round_trip(win, f, t, stress):
+        return interpolate_w(win, stokes_s(spread_w(win, f, t, stress), win.strain))
 
     def apply(positions, radii, forces, torques, stresslets, strain_offset):
-        s = strain(strain_offset)
-        st = stencil(positions, radii, s)
-        return interpolate_st(st, stokes_s(spread_st(st, forces, torques, stresslets), s))
-
-    def round_trip(st, s, f, t, stress):
-        return interpolate_st(st, stokes_s(spread_st(st, f, t, stress), s))
+        return round_trip(windows(positions, radii, strain_offset), forces, torques, stresslets)
 
     def strain_left(positions, radii, forces, torques, s, e_inf, stresslets):
         """Averaged strain rate on the particles, ambient included (traceless)."""
-        st = stencil(positions, radii, s)
-        e = round_trip(st, s, forces, torques, stresslets)[2]
+        e = round_trip(make_windows(positions, radii, s), forces, torques, stresslets)[2]
         return _traceless_symmetric(e_inf[None] + e)
 
     def m_ss_operator(positions, radii, s):
         """S -> -E(S), the rigidity block; projected on both sides it is symmetric
         on all of R^(N x 3 x 3) and positive definite on the traceless symmetric part."""
-        st = stencil(positions, radii, s)
+        win = make_windows(positions, radii, s)
         zeros3 = jnp.zeros(radii.shape + (3,), dtype=positions.dtype)
 
         def m_ss(stress):
             stress = _traceless_symmetric(stress)
-            return -_traceless_symmetric(round_trip(st, s, zeros3, zeros3, stress)[2])
+            return -_traceless_symmetric(round_trip(win, zeros3, zeros3, stress)[2])
 
         return m_ss
 
@@ -658,8 +697,7 @@ def fcm_solver(
                  if stresslet_guess is None else _traceless_symmetric(stresslet_guess))
         stresslets, iterations = rigid_stresslets(positions, radii, forces, torques, s,
                                                   e_inf, guess)
-        st = stencil(positions, radii, s)
-        u, omega, e_final = round_trip(st, s, forces, torques, stresslets)
+        u, omega, e_final = round_trip(make_windows(positions, radii, s), forces, torques, stresslets)
         left = jax.lax.stop_gradient(_traceless_symmetric(e_inf[None] + e_final))
         scale = jax.lax.stop_gradient(_strain_scale(radii, forces, torques, e_inf, 0.0, eta))
         safe_scale = jnp.where(scale > 0, scale, 1.0)
@@ -678,6 +716,8 @@ def fcm_solver(
         interpolate=jax.jit(interpolate),
         apply=jax.jit(apply),
         mobility=jax.jit(mobility),
+        windows=jax.jit(windows),
+        apply_windows=jax.jit(round_trip),
         grid=grid,
     )
 

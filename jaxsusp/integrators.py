@@ -91,7 +91,8 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
             throw=False,
         )
         z = jax.tree_util.tree_map(lambda a: a[-1], sol.ys)
-        new = commit(state, z["u"], state.offset + (z["strain"] - state.strain), z["strain"], t1, z["y"], ev0.v, ev0.gammadot)
+        new = commit(state, z["u"], state.offset + (z["strain"] - state.strain), z["strain"], t1, z["y"], ev0.v, ev0.gammadot,
+                     ev0.s_guess)
         # Cut the springs back to the Coulomb limit of the new configuration.
         ev1 = evaluate(new, p)
         if has_friction:

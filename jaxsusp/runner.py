@@ -81,6 +81,7 @@ def state_to_arrays(state) -> tuple[dict, dict]:
         v_guess=np.asarray(state.v_guess),
         strain_at_build=np.asarray(state.strain_at_build),
         rate=np.asarray(state.rate),
+        s_guess=np.asarray(state.s_guess),
         nbr_idx=np.asarray(nb.idx),
         nbr_reference=np.asarray(nb.reference_position),
     )
@@ -113,6 +114,8 @@ def state_from_arrays(sim, arrays, attrs):
         strain_at_build=jnp.asarray(arrays["strain_at_build"]),
         v_guess=jnp.asarray(arrays["v_guess"]),
         rate=jnp.asarray(arrays["rate"]),
+        # Checkpoints written before the far-field warm start: the fresh state's.
+        s_guess=jnp.asarray(arrays["s_guess"]) if "s_guess" in arrays else st.s_guess,
     )
 
 

@@ -80,6 +80,8 @@ class SimState:
     strain_at_build: () strain at the last neighbour rebuild.
     v_guess: (N, 6) last velocity solution (warm start of CG).
     rate: () shear rate of the last step (the next implicit step's bound uses it).
+    s_guess: (N, 3, 3) FCM stresslets of the last far-field solve (warm start
+       of its GMRES); (0, 3, 3) in scenes without the far field.
     """
 
     u: jax.Array
@@ -91,11 +93,12 @@ class SimState:
     strain_at_build: jax.Array
     v_guess: jax.Array
     rate: jax.Array
+    s_guess: jax.Array
 
 
 jax.tree_util.register_dataclass(
     SimState,
-    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "rate"],
+    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "rate", "s_guess"],
     meta_fields=[],
 )
 
@@ -136,7 +139,9 @@ class Evaluation(NamedTuple):
     (padding = P; neighbours.to_slots scatters per-pair data back);
     obs: dict name -> () observable (OBSERVABLES);
     info: dict of solver diagnostics (iterations, residual, converged,
-    min_gap_over_hr, n_contacts, range_overflow).
+    min_gap_over_hr, n_contacts, range_overflow);
+    s_guess: the next state's SimState.s_guess (the FCM stresslets of a
+    rate-controlled far-field solve; the state's own otherwise).
     """
 
     v: jax.Array
@@ -146,6 +151,7 @@ class Evaluation(NamedTuple):
     slots: jax.Array
     obs: dict
     info: dict
+    s_guess: jax.Array
 
 
 class ChunkStats(NamedTuple):
@@ -312,6 +318,7 @@ def make_simulation(
         balance, (R_FU + dt J^T k J) V = gammadot R_FE:E_hat + F_c + affine terms.
         ``listed``: geometry(state) of all listed pairs, if the caller has it."""
         listed = geometry(state) if listed is None else listed
+        s_guess = state.s_guess
         geom, slots, range_overflow = _nb.pairs_in_range(listed, range_capacity(state))
         implicit = dt is not None and has_contact
         if has_contact:
@@ -369,14 +376,15 @@ def make_simulation(
         if far_field:
             x_cart = _nb.to_cartesian(state.u, L, state.offset)
 
-            def ff_solve(b, g_, x0):
-                sol = ff.solve(x_cart, state.offset, apply, precond, b, g_, x0)
+            def ff_solve(b, g_, x0, s0=None):
+                sol = ff.solve(x_cart, state.offset, apply, precond, b, g_, x0, s0)
                 # FCM stresslets (Einstein part included) + the correction's pair part.
-                return sol.velocity, sol.stresslets + hydro.stresslets(nf, sol.velocity, g_) - g_ * ff.einstein, sol.info
+                s_tot = sol.stresslets + hydro.stresslets(nf, sol.velocity, g_) - g_ * ff.einstein
+                return sol.velocity, s_tot, sol.info, sol.stresslets
 
             if stress_control:
-                v1, s1, info1 = ff_solve(f_e, 1.0, None)
-                vc, sc, info2 = ff_solve(f_c, 0.0, None)
+                v1, s1, info1, _ = ff_solve(f_e, 1.0, None)
+                vc, sc, info2, _ = ff_solve(f_c, 0.0, None)
                 eta1 = 1.0 + jnp.sum(s1[:, 0, 1]) / volume
                 sig_c = jnp.sum(sc[:, 0, 1]) / volume
                 if has_contact:
@@ -388,7 +396,8 @@ def make_simulation(
                 ff_infos = (info1, info2)
             else:
                 gammadot = p.gammadot
-                v, s_ff, info1 = ff_solve(gammadot * f_e + f_c, gammadot, state.v_guess)
+                v, s_ff, info1, s_guess = ff_solve(gammadot * f_e + f_c, gammadot, state.v_guess,
+                                                   state.s_guess)
                 ff_infos = (info1,)
             iters = sum(i.iterations for i in ff_infos)
             resid = jnp.max(jnp.stack([i.residual for i in ff_infos]))
@@ -467,7 +476,7 @@ def make_simulation(
         if far_field:  # ---- far field: the coupled residual is the balance (velocity form) ----
             info["balance"] = resid
             info["fft_round_trips"] = sum(i.fft_round_trips for i in ff_infos)
-        return Evaluation(v, gammadot, cf_eff, geom, slots, obs, info)
+        return Evaluation(v, gammadot, cf_eff, geom, slots, obs, info, s_guess)
 
     def gap_bound(geom, v, gammadot, p):
         """Time for the fastest closing pair to use gap_fraction of its room to the wall
@@ -533,7 +542,7 @@ def make_simulation(
             dt = jnp.minimum(dt, jnp.min(jnp.where(closed & (w > 0), allow / jnp.where(w > 0, w, 1.0), jnp.inf)))
         return dt
 
-    def commit(state, u, offset, strain, time, y, v, rate):
+    def commit(state, u, offset, strain, time, y, v, rate, s_guess):
         """Fold the box, update the neighbour list and carry y by pair key."""
         u = jnp.mod(u, 1.0)
         offset, u = jax.lax.cond(jnp.abs(offset) >= 0.5, lambda a: _nb.fold_strain(*a), lambda a: a, (offset, u))
@@ -551,13 +560,15 @@ def make_simulation(
             v_guess=v,
             # Strongly typed: a weak-typed carry would retrace the next call.
             rate=jax.lax.convert_element_type(rate, state.rate.dtype),
+            s_guess=s_guess,
         )
 
     def _move(state, ev, dt, y_new):
         binv = jnp.linalg.inv(_nb.box_matrix(L, state.offset))
         u = state.u + dt * ev.v[:, :3] @ binv.T
         step = ev.gammadot * dt
-        return commit(state, u, state.offset + step, state.strain + step, state.time + dt, y_new, ev.v, ev.gammadot)
+        return commit(state, u, state.offset + step, state.strain + step, state.time + dt, y_new, ev.v, ev.gammadot,
+                      ev.s_guess)
 
     def direction(p):
         """+1 for forward shear, -1 for reversed shear (negative rate or stress)."""
@@ -703,6 +714,8 @@ def make_simulation(
             strain_at_build=jnp.zeros(()),
             v_guess=jnp.zeros((n, 6)),
             rate=jnp.asarray(rate0, float),
+            # Far field: the isolated-sphere stresslets, the dilute solution.
+            s_guess=rate0 * ff.einstein if far_field else jnp.zeros((0, 3, 3)),
         )
 
     def reallocate(state, growth: float = 1.5):

@@ -313,3 +313,25 @@ def test_bad_input_raises():
         farfield.far_field_model(np.array([1.0, -1.0]), 10.0)
     with pytest.raises(ValueError, match="gmres_tol"):
         farfield.far_field_model(np.ones(2), 10.0, gmres_tol=0.0)
+
+
+def test_previous_step_stresslets_warm_start_the_solve_without_changing_it():
+    """The state carries the last FCM stresslets (checkpointed with it); starting
+    GMRES from them gives the same solution as the dilute start, in fewer
+    iterations. Scenes without the far field carry none."""
+    scene = SCENE
+    positions, _ = packing.random_packing(scene)
+    sim = simulate.make_simulation(scene)
+    state = sim.init(positions / scene.box_length)
+    # The first start: isolated-sphere stresslets (20/3) pi a^3 E_hat at unit rate.
+    np.testing.assert_allclose(state.s_guess[:, 0, 1], (20.0 / 3.0) * math.pi * sim.radii**3 * 0.5, rtol=1e-12)
+    end, stats = sim.advance(state, sim.params, 0.004)
+    assert int(stats.steps) >= 2 and bool(stats.all_converged)
+    assert end.s_guess.shape == (scene.n_particles, 3, 3)
+    warm = sim.evaluate(end, sim.params)
+    cold = sim.evaluate(dataclasses.replace(end, s_guess=sim.init(end.u).s_guess), sim.params)
+    assert int(warm.info["iterations"]) < int(cold.info["iterations"])
+    assert float(jnp.linalg.norm(warm.v - cold.v) / jnp.linalg.norm(cold.v)) < 1e-5
+    assert float(warm.obs["eta"]) == pytest.approx(float(cold.obs["eta"]), rel=1e-5)
+    plain = simulate.make_simulation(scene.replace(far_field=False))
+    assert plain.init(end.u).s_guess.shape == (0, 3, 3)

@@ -312,6 +312,26 @@ def test_grand_mobility_matches_lattice_sum_on_sheared_lattice(strain_offset):
     assert _rel_err(e, e_ref[0]) < tol
 
 
+def test_windows_wrapping_the_box_match_lattice_sum_and_prebuilt_windows_match_apply():
+    # Centres within a node of the faces: every window wraps (the k slices of
+    # spreading fold back across the box), on the sheared lattice.
+    tol, box_length, s = 1e-8, 12.0, 0.3
+    n = fcm.grid_for_accuracy(1.0, box_length, tol)
+    solver = _solver(box_length, n, (1.0, 1.4), tol)
+    y = np.array([[0.05, 11.97, 0.02], [11.9, 0.1, 11.95], [6.0, 6.1, 11.99]])
+    ref = SpectralFCM(y, _A3, box_length, s)
+    args = (jnp.array(_F3), jnp.array(_T3), jnp.array(_S3))
+    u, om, e = solver.apply(jnp.array(y), jnp.array(_A3), *args, s)
+    u_ref, om_ref, e_ref = ref.apply(_F3[None], _T3[None], _S3[None])
+    assert _rel_err(u, u_ref[0]) < tol
+    assert _rel_err(om, om_ref[0]) < tol
+    assert _rel_err(e, e_ref[0]) < tol
+    win = solver.windows(jnp.array(y), jnp.array(_A3), s)
+    assert win.weights.shape == (3, 4, solver.grid.window**3)
+    for got, want in zip(solver.apply_windows(win, *args), (u, om, e)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(want))))
+
+
 def test_rigid_mobility_in_shear_matches_lattice_sum():
     tol, box_length, s = 1e-8, 12.0, 0.3
     solver = _solver(box_length, fcm.grid_for_accuracy(1.0, box_length, tol), (1.0, 1.4), tol)
