@@ -232,6 +232,48 @@ def markdown(meta, rows1, rows2):
     return "\n".join(lines)
 
 
+def plot(rows1, rows2, path):
+    """Error against wall time: the accuracy setting (mobility and stress errors of
+    the phi = 0.5 scene against one solve) and the grid sweep (self mobilities
+    against the scene's solve on that grid)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, (ax2, ax1) = plt.subplots(1, 2, figsize=(10, 4))
+    for key, t_key, label, marker in (
+            ("forces_velocity_error", "forces_solve_s", "U, imposed forces", "o"),
+            ("shear_velocity_error", "shear_solve_s", "U, shear", "s"),
+            ("shear_stress_error", "shear_solve_s", "particle stress (viscosity), shear", "^")):
+        t = [r[t_key] for r in rows2]
+        e = [r[key] for r in rows2]
+        ax2.loglog(t, e, marker=marker, label=label)
+    for r in rows2:
+        ax2.annotate(f"tol {r['tol']:.0e}", (r["shear_solve_s"], r["shear_velocity_error"]),
+                     textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax2.set_xlabel("wall time of one rigid solve [s]")
+    ax2.set_ylabel("relative error")
+    ax2.set_title("phi = 0.5 scene, accuracy setting tol")
+    ax2.legend(fontsize=7)
+    t = [r["scene_solve_s"] for r in rows1]
+    for key, label in (("error_translation", "mu_t (one sphere)"), ("error_rotation", "mu_r (one sphere)")):
+        ax1.loglog(t, [max(r[key], 1e-16) for r in rows1], marker="o", label=label)
+    for r in rows1:
+        ax1.annotate(f"n {r['n_grid']}", (r["scene_solve_s"], max(r["error_rotation"], 1e-16)),
+                     textcoords="offset points", xytext=(4, 2), fontsize=7)
+    ax1.set_xlabel("wall time of one scene solve on that grid [s]")
+    ax1.set_ylabel("relative error of the self mobility")
+    ax1.set_title("grid spacing sweep")
+    ax1.legend(fontsize=7)
+    for ax in (ax1, ax2):
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer grids and tolerances")
@@ -251,7 +293,8 @@ def main():
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, "fcm_error_vs_runtime.json"), "w") as fh:
         json.dump(dict(meta=meta, error_vs_h=rows1, accuracy_setting=rows2), fh, indent=2)
-    text = markdown(meta, rows1, rows2)
+    plot(rows1, rows2, os.path.join(RESULTS, "fcm_error_vs_runtime.png"))
+    text = markdown(meta, rows1, rows2) + "\n![error against wall time](fcm_error_vs_runtime.png)\n"
     with open(os.path.join(RESULTS, "fcm_error_vs_runtime.md"), "w") as fh:
         fh.write(text)
     print()

@@ -26,8 +26,8 @@ R_corr acting on V:
   c1/xi + c2 ln(1/xi) is evaluated in closed form. The correction is tapered
   (C1) to zero at the lubrication cut-off, so the step stays continuous;
   beyond it the pair is FCM's alone (FCM's own squeeze resistance is 8.5 %
-  low at xi = 0.5, 1.7 % at xi = 1, unbounded: a cut-off of 1 rather than the
-  default 0.5 removes most of that). The total squeeze resistance of a pair in
+  low at xi = 0.5, 1.7 % at xi = 1, unbounded: the cut-off of 1, the default
+  of far-field scenes and of this module, rather than 0.5 removes most of that). The total squeeze resistance of a pair in
   the box L = 10, FCM + correction, is the exact X11A - X12A to < 0.6 % below
   the taper, the rest being the periodic images (tests/test_farfield.py).
   FarFieldModel.near_field is the scene's near-field operator with these
@@ -245,7 +245,7 @@ def far_field_model(
     precondition_tol: float = 1e-1,
     precondition_maxiter: int = 200,
     lubrication: bool = True,
-    gap_cutoff: float = 0.5,
+    gap_cutoff: float = 1.0,
     taper: float = 0.5,
     xi_floor: float = 1e-4,
 ) -> FarFieldModel:

@@ -106,11 +106,13 @@ class Scene:
       lubrication, contact, friction, far_field: physics flags (trace-time
         switches). friction requires contact.
       lubrication_cutoff: lubrication acts for gaps below this, in units of the
-        pair mean radius (a_i + a_j)/2 (0.5). With far_field, the FCM
+        pair mean radius (a_i + a_j)/2. None (default): 0.5, or 1.0 with the
+        far field (``resolved_lubrication_cutoff``). With far_field, the FCM
         correction (exact pair minus FCM's pair) acts below it and FCM alone
         beyond: 1.0 keeps the squeeze resistance within 1 % of the exact one
-        up to gap 0.5 and 2.5 % up to 1; the default 0.5 leaves a 9 % dip at
-        gaps 0.4-0.5 (FCM's own pair is low there; tests/test_farfield.py).
+        up to gap 0.5 and 2.5 % up to 1, where 0.5 leaves a 9 % dip at gaps
+        0.4-0.5 (FCM's own pair is low there; tests/test_farfield.py), for
+        5-16 % more time per step (N = 100-300; benchmarks/README.md).
       integrator: "implicit" (default: step with the contact springs treated by
         linearised backward Euler, stable at any stiffness), "euler" (explicit,
         step bounded by the contact stiffness) or "adaptive" (diffrax Tsit5).
@@ -139,7 +141,7 @@ class Scene:
     contact: bool = True
     friction: bool = True
     far_field: bool = False
-    lubrication_cutoff: float = 0.5
+    lubrication_cutoff: float | None = None
     integrator: str = "implicit"
     dt: float | None = None
     rtol: float = 1e-4
@@ -158,10 +160,10 @@ class Scene:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
 
         for name in ("phi", "size_ratio", "small_fraction", "hr", "delta_c_over_hr", "nu",
-                     "lubrication_cutoff", "rtol", "atol", "strain", "output_every",
+                     "rtol", "atol", "strain", "output_every",
                      "checkpoint_every", "snapshot_every"):
             set_(name, _as_float(name, getattr(self, name)))
-        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt"):
+        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt", "lubrication_cutoff"):
             value = getattr(self, name)
             set_(name, None if value is None else _as_float(name, value))
         for name in ("lubrication", "contact", "friction", "far_field"):
@@ -230,7 +232,7 @@ class Scene:
         if self.friction and self.mu is None:
             raise ValueError("Scene.friction = True but Scene.mu (the friction law) is missing; "
                              "give e.g. mu = ('constant', 1.0) or ('brizmer', 0.27, 0.35)")
-        if not self.lubrication_cutoff > 0.0:
+        if self.lubrication_cutoff is not None and not self.lubrication_cutoff > 0.0:
             raise ValueError(f"Scene.lubrication_cutoff = {self.lubrication_cutoff} must be > 0")
         if self.integrator not in _INTEGRATORS:
             raise ValueError(f"Scene.integrator = {self.integrator!r} must be one of {_INTEGRATORS}")
@@ -294,12 +296,14 @@ class Scene:
         # Minimum image: a pair interaction (contact and lubrication) must not see two
         # images of one particle.
         a2 = self.size_ratio if self.n_large > 0 else 1.0
-        reach = 2.0 * a2 * (1.0 + 0.5 * self.lubrication_cutoff)
+        reach = 2.0 * a2 * (1.0 + 0.5 * self.resolved_lubrication_cutoff)
         if not self.box_length > 2.0 * reach:
             raise ValueError(
                 f"Scene: box_length = {self.box_length:.4g} a1 is too small for the minimum "
                 f"image convention; it must exceed 2 x the pair range {reach:.4g} a1 "
-                "(use more particles)")
+                f"(lubrication cut-off {self.resolved_lubrication_cutoff:g}): use more "
+                "particles" + (" or a smaller lubrication_cutoff (the far-field default "
+                               "is 1.0)" if self.far_field else ""))
 
     # -------------------------------------------------------------- derived
     def radii(self) -> np.ndarray:
@@ -422,6 +426,14 @@ class Scene:
         except tomllib.TOMLDecodeError as err:
             raise ValueError(f"Scene: invalid TOML in {path}: {err}") from err
         return cls.from_dict(d)
+
+    @property
+    def resolved_lubrication_cutoff(self) -> float:
+        """The lubrication cut-off in use (gap over mean radius): the field, or by
+        default 0.5 (1.0 with the far field, see the class docstring)."""
+        if self.lubrication_cutoff is not None:
+            return self.lubrication_cutoff
+        return 1.0 if self.far_field else 0.5
 
     def to_toml_string(self) -> str:
         """Flat TOML of :meth:`to_dict`, floats written exactly (repr); derived sizes as comments."""

@@ -257,7 +257,7 @@ def make_simulation(
     has_contact = bool(scene.contact)
     has_friction = bool(scene.friction) and has_contact
     stress_control = scene.control == "stress"
-    gap_cut_factor = float(scene.lubrication_cutoff)
+    gap_cut_factor = float(scene.resolved_lubrication_cutoff)
     hr0 = float(scene.hr)
     a_max = float(radii_np.max())
     # Pairs matter within the lubrication range, or within the asperity range.

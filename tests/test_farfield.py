@@ -232,7 +232,8 @@ def test_dilute_viscosity_is_einstein_with_lattice_correction():
     assert float(sol.info.residual) < 1e-9
 
 
-SCENE = Scene(0.3, n_particles=20, mu=("constant", 0.5), reduced_shear_rate=1.0, far_field=True, seed=1)
+SCENE = Scene(0.3, n_particles=20, mu=("constant", 0.5), reduced_shear_rate=1.0, far_field=True, seed=1,
+              lubrication_cutoff=0.5)  # the box (L = 7.4) is too small for the far-field default 1.0
 
 
 @pytest.fixture(scope="module")
@@ -254,7 +255,7 @@ def test_coupled_solve_balances_forces_and_matches_fcm_mobility(rate_run):
     radii = jnp.asarray(sim.radii)
     x = neighbours.to_cartesian(state.u, L, state.offset)
     geom = ev.geom
-    model = farfield.far_field_model(sim.radii, L, gap_cutoff=SCENE.lubrication_cutoff)
+    model = farfield.far_field_model(sim.radii, L, gap_cutoff=SCENE.resolved_lubrication_cutoff)
     hydro = model.near_field  # the correction blocks the scene's solve used
     nf = hydro.assemble(geom)
     drag = model.drag

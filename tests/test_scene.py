@@ -253,3 +253,18 @@ def test_example_scenes_load():
     paper = Scene.from_toml(EXAMPLES / "paper_phi045_brizmer.toml")
     assert paper.phi == 0.45 and paper.mu == ("brizmer", 0.27, 0.35) and paper.strain == 40.0
     assert paper.box_length == pytest.approx(16.0, rel=3e-3) and 280 <= paper.n_particles <= 320
+
+
+def test_lubrication_cutoff_default_follows_the_far_field_switch():
+    near = Scene(0.4, n_particles=100, mu=("constant", 0.5), reduced_shear_rate=1.0)
+    assert near.lubrication_cutoff is None and near.resolved_lubrication_cutoff == 0.5
+    far = near.replace(far_field=True)
+    assert far.resolved_lubrication_cutoff == 1.0
+    assert "lubrication_cutoff" not in far.to_dict()
+    assert Scene.from_dict(far.to_dict()) == far
+    fixed = far.replace(lubrication_cutoff=0.5)
+    assert fixed.resolved_lubrication_cutoff == 0.5
+    assert Scene.from_dict(fixed.to_dict()).resolved_lubrication_cutoff == 0.5
+    # The far-field default widens the pair reach: a box fine at 0.5 can be too small.
+    with pytest.raises(ValueError, match="box_length"):
+        Scene(0.3, n_particles=20, mu=("constant", 0.5), reduced_shear_rate=1.0, far_field=True)
