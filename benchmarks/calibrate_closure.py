@@ -74,11 +74,14 @@ def main():
     ap.add_argument("--gamma", type=float, nargs="+", default=[0.01, 0.1, 1.0, 10.0, 100.0])
     ap.add_argument("--preshear", type=float, default=1.0)
     ap.add_argument("--window", type=float, default=1.5)
+    ap.add_argument("--far-field", action="store_true",
+                    help="FCM far field on (the paper's model); writes calibrate_closure_far_field.*")
     args = ap.parse_args()
     t0 = time.perf_counter()
     phis, gams, means, errs, laws, gaps = [], [], [], [], [], []
     for phi in args.phi:
-        scene = Scene(phi=phi, n_particles=args.n, mu=("brizmer", 0.27, 0.35), reduced_shear_rate=1.0)
+        scene = Scene(phi=phi, n_particles=args.n, mu=("brizmer", 0.27, 0.35), reduced_shear_rate=1.0,
+                      far_field=args.far_field)
         sim = make_simulation(scene)
         for g in args.gamma:
             t = time.perf_counter()
@@ -110,6 +113,8 @@ def main():
              "|---|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['phi']} | {r['Gamma']:g} | {r['reduced_stress']:.3g} | {r['eta']:.3g} | {r['eta_err']:.2g} | "
               f"{r['mu_mean']:.3f} | {r['mu_mean_err']:.2g} | {r['eta_contact']:.3g} | {r['min_gap_over_hr']:.3g} |" for r in rows]
+    model = ("FCM far field + near-field correction (lubrication cut-off "
+             f"{scene.resolved_lubrication_cutoff:g})" if args.far_field else "near-field model")
     lines += ["", f"Paper: 1.69 (Table 3: phi_m(0) = {TABLE3.phi_m0}, phi_m(inf) = {TABLE3.phi_m_inf}).", ""]
     fits = {}
     for name, c in cal.items():
@@ -118,10 +123,10 @@ def main():
                           identifiability={k: v for k, v in c.identifiability.items() if k in ("singular", "unidentified", "at_bound")})
         lines += [f"({name})", "", "```", c.summary(), "```", ""]
     lines.append(f"N = {args.n}, {args.members} members per point, pre-shear {args.preshear} strain, window "
-                 f"{args.window} strain, automatic step; near-field model. Errors: ensemble standard errors (members are "
+                 f"{args.window} strain, automatic step; {model}. Errors: ensemble standard errors (members are "
                  f"independent packings); fit errors from the Gauss-Newton covariance. Total {time.perf_counter() - t0:.0f} s, "
                  f"peak RSS {peak_rss_mb():.0f} MiB.")
-    write("calibrate_closure", dict(args=vars(args), points=rows, fits=fits, wall_s=time.perf_counter() - t0,
+    write("calibrate_closure_far_field" if args.far_field else "calibrate_closure", dict(args=vars(args), points=rows, fits=fits, wall_s=time.perf_counter() - t0,
                                     budget_member_strain=sur.budget_member_strain), "\n".join(lines))
 
 
