@@ -27,9 +27,10 @@ R_corr acting on V:
   (C1) to zero at the lubrication cut-off, so the step stays continuous;
   beyond it the pair is FCM's alone (FCM's own squeeze resistance is 8.5 %
   low at xi = 0.5, 1.7 % at xi = 1, unbounded: the cut-off of 1, the default
-  of far-field scenes and of this module, rather than 0.5 removes most of that). The total squeeze resistance of a pair in
-  the box L = 10, FCM + correction, is the exact X11A - X12A to < 0.6 % below
-  the taper, the rest being the periodic images (tests/test_farfield.py).
+  of far-field scenes and of this module, rather than 0.5 removes most of
+  that). The total squeeze resistance of a pair in the box L = 10, FCM +
+  correction, is the exact X11A - X12A to < 0.6 % below the taper, the rest
+  being the periodic images (tests/test_farfield.py).
   FarFieldModel.near_field is the scene's near-field operator with these
   blocks (drag + R_corr, hydrodynamics.NearFieldModel interface);
 * the isolated-sphere drag in the scene's near-field operator is NOT a
@@ -317,7 +318,7 @@ def far_field_model(
           v_guess: (N, 6) warm start of V (None: zero).
           s_guess: (N, 3, 3) warm start of S (None: the isolated-sphere
             stresslets gammadot (20/3) pi a^3 E_hat, the dilute solution); the
-            previous step's S saves about a third of the iterations.
+            previous step's S saves ~15 % of the iterations (39 -> 33 at N = 200).
         Returns:
           CoupledSolution(V, S_FCM, info).
         """

@@ -442,17 +442,12 @@ def _make_operators(grid: FCMGrid):
             delta_d * rz[:, None, None, :],
         ], axis=1).reshape(shape[0], 4, -1)
         rows = ii * n + jj[:, :, None]
-        # Materialised: fused into their consumers the Gaussians would be
-        # recomputed inside the scatter and the gather (2x the round trip).
-        return jax.lax.optimization_barrier(FCMWindows(
-            index.reshape(shape[0], -1), rows.reshape(shape[0], -1), kk[:, 0], weights,
-            sigma_d, s))
+        return FCMWindows(index.reshape(shape[0], -1), rows.reshape(shape[0], -1), kk[:, 0], weights,
+                          sigma_d, s)
 
     def spread_w(win: FCMWindows, forces, torques, stresslets):
         g = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
-        # The division ends the (N, 3, 3) chain in an op XLA counts as
-        # expensive, so it is computed once instead of being fused into the
-        # (N, P^3, 3) expression below and recomputed at every node.
+        # G . grad Delta_D = -(G r) Delta_D / sigma_D^2: the weights hold r Delta_D.
         g = g / win.dipole_width[:, None, None] ** 2
         w = win.weights
         # Written out rather than an einsum: XLA's CPU batched small matmul is
@@ -461,10 +456,9 @@ def _make_operators(grid: FCMGrid):
                   - w[:, 1, :, None] * g[:, None, :, 0]
                   - w[:, 2, :, None] * g[:, None, :, 1]
                   - w[:, 3, :, None] * g[:, None, :, 2])  # (N, P^3, 3)
-        # The values are materialised first (fused into the scatter they are
-        # computed element by element), then added as (P, 3) slices along k of
-        # a k-padded grid whose overhang is folded back (periodic in k).
-        values = jax.lax.optimization_barrier(values).reshape(-1, p_nodes, 3)
+        # Added as (P, 3) slices along k of a k-padded grid whose overhang is
+        # folded back (periodic in k).
+        values = values.reshape(-1, p_nodes, 3)
         starts = jnp.stack([win.rows.reshape(-1),
                             jnp.repeat(win.k_start, win.rows.shape[1])], axis=-1)
         padded = jax.lax.scatter_add(
