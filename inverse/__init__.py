@@ -5,6 +5,9 @@ correct parallel-plate rim values (Mooney-Rabinowitsch, eq. 4.2), flag
 settling (Shields number, eq. 4.1), fit Sigma_c and the friction law mu(Fn)
 through the viscosity closure (eqs. 3.1-3.5) with Laplace uncertainties, and
 extract alpha0(Sigma), phi_m(Sigma), mu_eff(Fn) per stress (figures 12, 13, 17).
+Closure constants measured by simulations enter that fit as a prior with their
+errors (:class:`ClosurePrior`), which is how Sigma_c and Lc get an error bar
+that includes the simulations' error of the 1.69.
 
 Simulation path (:mod:`inverse.simfit`): ensembles of pre-sheared states,
 forward-mode derivatives of short windows (checked against finite differences
@@ -30,6 +33,10 @@ from .flowcurve import (
     flow_curves_from_arrays as flow_curves_from_arrays,
     read_flow_curves as read_flow_curves,
     write_flow_curves as write_flow_curves,
+)
+from .prior import (
+    ClosurePrior as ClosurePrior,
+    read_closure_prior as read_closure_prior,
 )
 from .rheometry import (
     correct_rim_values as correct_rim_values,
@@ -69,6 +76,7 @@ def __getattr__(name):
 
 __all__ = [
     "CLOSURE_FIELDS",
+    "ClosurePrior",
     "IDENTIFIABILITY_NOTE",
     "FitResult",
     "FlowCurveProblem",
@@ -83,6 +91,7 @@ __all__ = [
     "mooney_rabinowitsch",
     "parallel_plate_rim_stress",
     "per_stress_jamming",
+    "read_closure_prior",
     "read_flow_curves",
     "settling_flags",
     "shields_number",

@@ -1,7 +1,7 @@
 """``jaxsusp fit``: closure fit of rheometer flow curves from the command line.
 
     jaxsusp fit DATA.csv --eta0 0.487 --a1 16e-6 --out FIT.json \\
-        [--law brizmer|monotone] [--figures DIR]
+        [--law brizmer|monotone] [--closure-prior PRIOR.json] [--figures DIR]
 
 (also ``python -m inverse.cli ...``). Steps: read and validate DATA.csv (and
 DATA.toml beside it), Mooney-Rabinowitsch on rows marked apparent (eq. 4.2),
@@ -40,6 +40,10 @@ def build_parser(prog: str = "jaxsusp fit") -> argparse.ArgumentParser:
     parser.add_argument("--sigma-c", type=float, help="hold Sigma_c fixed at this value [Pa]")
     parser.add_argument("--free-closure", nargs="+", default=(), metavar="FIELD",
                         help="closure constants to fit too (e.g. stress_scale: shows the degeneracy)")
+    parser.add_argument("--closure-prior", metavar="PRIOR.json",
+                        help="closure constants measured by simulations, with errors (inverse.ClosurePrior JSON, "
+                        "e.g. benchmarks/results/closure_prior_far_field.json): fitted with that prior, so "
+                        "Sigma_c and Lc carry the error of the simulated stress_scale (the 1.69)")
     parser.add_argument("--mr-window", type=int, default=7,
                         help="points per local quadratic fit of the Mooney-Rabinowitsch slope")
     parser.add_argument("--sh-min", type=float, default=10.0,
@@ -71,7 +75,9 @@ def _table_text(table) -> str:
         lines.append(
             f"    {table.stress[i]:10.4g}  {int(table.n_phi[i]):5d}  "
             f"{_fmt(table.alpha0[i], table.alpha0_err[i], '{:.3f}'):16s}  "
-            f"{_fmt(table.phi_m[i], table.phi_m_err[i], '{:.4f}'):17s}  {mu:16s} {table.fn[i]:.3g}"
+            f"{_fmt(table.phi_m[i], table.phi_m_err[i], '{:.4f}'):17s}  {mu:16s} "
+            + (_fmt(table.fn[i], table.fn_err[i], "{:.3g}") if table.fn_err is not None and table.fn_err[i] > 0
+               else f"{table.fn[i]:.3g}")
         )
     return "\n".join(lines)
 
@@ -82,6 +88,7 @@ def main(argv=None) -> int:
     from . import report
     from .fit import fit_flow_curves, per_stress_jamming
     from .flowcurve import read_flow_curves
+    from .prior import read_closure_prior
     from .rheometry import correct_rim_values, settling_flags
 
     args = build_parser().parse_args(argv)
@@ -109,10 +116,14 @@ def main(argv=None) -> int:
         else:
             flags = None
             rheometry["shields"] = "not computed: delta_rho_kg_m3 missing from the metadata"
+        prior = read_closure_prior(args.closure_prior) if args.closure_prior else None
         result = fit_flow_curves(curves, law=args.law, free_closure=tuple(args.free_closure),
-                                 sigma_c=args.sigma_c, n_knots=args.knots, a1_err=args.a1_err)
+                                 sigma_c=args.sigma_c, n_knots=args.knots, a1_err=args.a1_err,
+                                 closure_prior=prior)
+        ss_err = result.closure_err.get("stress_scale", 0.0) if prior is not None else 0.0
         try:
-            table = per_stress_jamming(curves, closure=result.closure, sigma_c=result.sigma_c)
+            table = per_stress_jamming(curves, closure=result.closure, sigma_c=result.sigma_c,
+                                       stress_scale_err=ss_err if math.isfinite(ss_err) else 0.0)
             table_note = None
         except ValueError as exc:
             table, table_note = None, str(exc)

@@ -49,6 +49,7 @@ from jaxsusp.contact import asperity_radius as contact_asperity_radius
 from jaxsusp.friction import FrictionLaw, monotone_law_from_points
 
 from .flowcurve import FlowCurves, flow_curves_from_arrays
+from .prior import CLOSURE_FIELDS, ClosurePrior
 from .rheometry import parallel_plate_rim_stress
 
 __all__ = [
@@ -64,7 +65,6 @@ __all__ = [
     "simulate_flow_curves",
 ]
 
-CLOSURE_FIELDS = tuple(f.name for f in dataclasses.fields(ClosureParams))
 LAWS = ("brizmer", "monotone")
 
 IDENTIFIABILITY_NOTE = (
@@ -134,12 +134,17 @@ def _log_errors(curves: FlowCurves) -> tuple[np.ndarray, bool, str]:
 
 # --------------------------------------------------------------------------- problem
 class _Spec(NamedTuple):
-    """Static layout of theta: [ln Sigma_c]? + law params + [ln closure field]*."""
+    """Static layout of theta: [ln Sigma_c]? + law params + [ln closure field]*.
+
+    prior_fields: the free closure fields that carry a :class:`ClosurePrior`
+    (each adds one residual row).
+    """
 
     law: str
     fit_sigma_c: bool
     n_law: int
     free_closure: tuple[str, ...]
+    prior_fields: tuple[str, ...] = ()
 
 
 class _Data(NamedTuple):
@@ -152,18 +157,23 @@ class _Data(NamedTuple):
 
 
 class _Fixed(NamedTuple):
-    """Values not fitted: ln Sigma_c (if fixed), the base closure, law constants."""
+    """Values not fitted: ln Sigma_c (if fixed), the base closure, law constants,
+    and the closure prior: (F,) ln c_hat and (F, F) whitening L^-1 ((0,), (0, 0) without)."""
 
     log_sigma_c: jax.Array
     closure: ClosureParams
     law_aux: tuple
+    prior_log_mean: jax.Array
+    prior_whitening: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
 class FlowCurveProblem:
     """The least-squares problem of the closure fit, a pytree.
 
-    ``residuals(theta)`` (n,) are (ln eta_obs - ln eta_model)/sigma(ln eta);
+    ``residuals(theta)`` (n + F,) are (ln eta_obs - ln eta_model)/sigma(ln eta)
+    for the n data points, then the F whitened closure-prior rows
+    L^-1 (ln c - ln c_hat) (:mod:`inverse.prior`; F = 0 without a prior);
     ``loss(theta) = sum(residuals^2)/2``. Layout of theta (p,) in
     ``parameter_names``. Build it with :func:`build_problem`.
 
@@ -203,7 +213,25 @@ class FlowCurveProblem:
         log_sigma_c, law, closure = self.unpack(theta)
         return jnp.log(viscosity_vs_stress(phi, stress * jnp.exp(-log_sigma_c), law, closure))
 
+    @property
+    def n_data(self) -> int:
+        return int(self.data.phi.shape[0])
+
+    @property
+    def n_residuals(self) -> int:
+        return self.n_data + len(self.spec.prior_fields)
+
     def residuals(self, theta: jax.Array) -> jax.Array:
+        """(n + F,) weighted residuals in ln eta_S, then the prior rows."""
+        r = self.data_residuals(theta)
+        if not self.spec.prior_fields:
+            return r
+        i0 = (1 if self.spec.fit_sigma_c else 0) + self.spec.n_law
+        idx = [i0 + self.spec.free_closure.index(f) for f in self.spec.prior_fields]
+        prior_rows = self.fixed.prior_whitening @ (theta[jnp.asarray(idx)] - self.fixed.prior_log_mean)
+        return jnp.concatenate([r, prior_rows])
+
+    def data_residuals(self, theta: jax.Array) -> jax.Array:
         """(n,) weighted residuals in ln eta_S."""
         d = self.data
         log_sigma_c, law, closure = self.unpack(theta)
@@ -241,6 +269,7 @@ def build_problem(
     sigma_c: float | None = None,
     n_knots: int = 6,
     mu_min: float = 0.01,
+    closure_prior: ClosurePrior | None = None,
 ) -> FlowCurveProblem:
     """The least-squares problem for ``curves`` (validated, no apparent rows).
 
@@ -255,6 +284,9 @@ def build_problem(
       sigma_c: hold Sigma_c fixed at this value [Pa] (required for
         law="monotone", whose knots are placed in Fn/Lc).
       n_knots, mu_min: monotone-law knots and floor.
+      closure_prior: simulation-measured closure constants (:class:`ClosurePrior`):
+        its fields are freed (added to ``free_closure``), start at the prior
+        values, and add one whitened residual row each.
     """
     if law not in LAWS:
         raise ValueError(f"law = {law!r}: expected one of {LAWS}")
@@ -269,6 +301,10 @@ def build_problem(
         raise ValueError(f"free_closure: unknown closure field(s) {unknown}; known: {list(CLOSURE_FIELDS)}")
     if len(set(free_closure)) != len(free_closure):
         raise ValueError(f"free_closure: repeated field in {free_closure}")
+    if closure_prior is not None and not isinstance(closure_prior, ClosurePrior):
+        raise ValueError(f"closure_prior must be an inverse.ClosurePrior, got {type(closure_prior).__name__}")
+    prior_fields = closure_prior.fields if closure_prior is not None else ()
+    free_closure += tuple(f for f in prior_fields if f not in free_closure)
     if sigma_c is not None and not (math.isfinite(sigma_c) and sigma_c > 0):
         raise ValueError(f"sigma_c = {sigma_c!r} must be a positive number [Pa]")
     if law == "monotone" and sigma_c is None:
@@ -276,6 +312,8 @@ def build_problem(
     if law == "monotone" and n_knots < 2:
         raise ValueError(f"n_knots = {n_knots} must be >= 2")
     closure = ClosureParams(**{f: float(getattr(closure, f)) for f in CLOSURE_FIELDS})
+    if closure_prior is not None:
+        closure = closure_prior.apply_to(closure)
 
     sigma_log, _, _ = _log_errors(curves)
     data = _Data(
@@ -301,8 +339,11 @@ def build_problem(
         log_sigma_c=jnp.asarray(math.log(sigma_c) if sigma_c is not None else 0.0),
         closure=closure,
         law_aux=law_aux,
+        prior_log_mean=jnp.asarray(np.log(closure_prior.values) if prior_fields else np.zeros(0)),
+        prior_whitening=jnp.asarray(closure_prior.whitening() if prior_fields else np.zeros((0, 0))),
     )
-    spec = _Spec(law=law, fit_sigma_c=sigma_c is None, n_law=n_law, free_closure=free_closure)
+    spec = _Spec(law=law, fit_sigma_c=sigma_c is None, n_law=n_law, free_closure=free_closure,
+                 prior_fields=prior_fields)
     return FlowCurveProblem(spec=spec, parameter_names=tuple(names), data=data, fixed=fixed)
 
 
@@ -379,7 +420,7 @@ def _optimise(problem: FlowCurveProblem, starts, learning_rate, n_adam: int, n_l
         lam = jnp.where(in_lm, jnp.clip(jnp.where(accept, lam * 0.3, lam * 10.0), 1e-12, 1e12), lam)
         return (theta_next, state, lam, best, best_value, r, jac), None
 
-    n, p = problem.data.phi.shape[0], starts.shape[1]
+    n, p = problem.n_residuals, starts.shape[1]
     init = (theta0, opt.init(theta0), jnp.asarray(1e-3), theta0, jnp.asarray(jnp.inf),
             jnp.zeros(n), jnp.zeros((n, p)))
     (theta, _, _, _, _, r, jac), _ = jax.lax.scan(body, init, jnp.arange(n_total + 1))
@@ -460,7 +501,11 @@ class FitResult:
       theta, covariance: optimum (p,) and its covariance (p, p) in theta.
       correlation: (p, p) correlation matrix (the same for the physical
         parameters to first order: each is a monotone map of one theta).
-      chi2, n_points, n_parameters: chi2 = sum of squared weighted residuals.
+      chi2, n_points, n_parameters: chi2 = sum of squared weighted residuals
+        (data rows and, with a closure prior, its rows; dof counts both).
+      closure_prior: the :class:`ClosurePrior` used (None without); chi2_prior
+        its rows' share of chi2 (a value well above F says the data pull the
+        constants away from the simulations' values).
       error_model: how sigma(ln eta) was obtained.
       errors_given: True if the data carried errors.
       identifiability: dict: note, singular flag, eigenvalues, null directions.
@@ -496,10 +541,17 @@ class FitResult:
     eta0: float
     a1: float
     source: str = ""
+    closure_prior: ClosurePrior | None = None
+    chi2_prior: float = 0.0
+
+    @property
+    def n_prior(self) -> int:
+        """Residual rows of the closure prior (one per field)."""
+        return 0 if self.closure_prior is None else len(self.closure_prior.fields)
 
     @property
     def dof(self) -> int:
-        return self.n_points - self.n_parameters
+        return self.n_points + self.n_prior - self.n_parameters
 
     @property
     def reduced_chi2(self) -> float:
@@ -555,6 +607,8 @@ class FitResult:
             "sigma_c_fixed": self.sigma_c_fixed,
             "Lc_N": _finite_or_none(self.critical_load),
             "Lc_err_N": _finite_or_none(self.critical_load_err),
+            "sigma_c_log_err": _finite_or_none(self.sigma_c_err / self.sigma_c),
+            "Lc_log_err": _finite_or_none(self.critical_load_err / self.critical_load),
             "a1_m": self.a1,
             "eta0_Pa_s": self.eta0,
             "sigma_c_times_stress_scale_Pa": _finite_or_none(self.sigma_c_times_stress_scale),
@@ -576,6 +630,9 @@ class FitResult:
             "converged": self.converged,
             "gradient_norm": _finite_or_none(self.gradient_norm),
         }
+        if self.closure_prior is not None:
+            out["closure_prior"] = self.closure_prior.to_dict()
+            out["closure_prior"]["chi2"] = _finite_or_none(self.chi2_prior)
         if per_stress is not None:
             out["per_stress"] = per_stress.to_dict()
         if extra:
@@ -598,11 +655,16 @@ class FitResult:
                 return f"{fmt.format(v)} +- (not identified)"
             return f"{fmt.format(v)} +- {fmt.format(e)}"
 
+        def factor(v, e):
+            w = e / v if v > 0 else math.nan
+            return f" (a factor {math.exp(w):.3g} at one sigma)" if math.isfinite(w) and w > 0.2 else ""
+
         lines = [f"closure fit ({self.law_kind} law) of {self.source or 'flow curves'}"]
         fixed = " (held fixed)" if self.sigma_c_fixed else ""
-        lines.append(f"  Sigma_c          {pm(self.sigma_c, self.sigma_c_err)} Pa{fixed}")
+        lines.append(f"  Sigma_c          {pm(self.sigma_c, self.sigma_c_err)} Pa{fixed}"
+                     f"{factor(self.sigma_c, self.sigma_c_err)}")
         lines.append(f"  Lc = 6pi a1^2 Sc {pm(self.critical_load * 1e9, self.critical_load_err * 1e9)} nN"
-                     f"  (a1 = {self.a1 * 1e6:g} um)")
+                     f"  (a1 = {self.a1 * 1e6:g} um){factor(self.critical_load, self.critical_load_err)}")
         if self.law_kind == "brizmer":
             m = self.mu_law
             lines.append(f"  mu_inf           {pm(m['mu_inf'], m['mu_inf_err'] if m['mu_inf_err'] is not None else math.inf)}")
@@ -613,6 +675,8 @@ class FitResult:
                 lines.append(f"  mu(Fn = {f:.3g} N) {pm(mu, e if e is not None else math.inf)}")
         for k, v in self.closure_err.items():
             lines.append(f"  {k:<16} {pm(float(getattr(self.closure, k)), v)}")
+        if self.closure_prior is not None:
+            lines.append(f"  {self.closure_prior.summary()}; its chi2 share {self.chi2_prior:.3g}")
         lines.append(f"  Sigma_c x stress_scale = {pm(self.sigma_c_times_stress_scale, self.sigma_c_times_stress_scale_err)} Pa (identified)")
         lines.append(f"  chi2 = {self.chi2:.4g} for {self.n_points} points, {self.n_parameters} parameters "
                      f"(reduced {self.reduced_chi2:.3g}); errors {self.error_model.split(':')[0]}")
@@ -638,6 +702,7 @@ def fit_flow_curves(
     n_adam: int = 300,
     learning_rate: float = 0.05,
     n_lm: int = 40,
+    closure_prior: ClosurePrior | None = None,
 ) -> FitResult:
     """Fit Sigma_c and mu(Fn) to flow curves, all volume fractions jointly.
 
@@ -659,6 +724,13 @@ def fit_flow_curves(
       n_knots, mu_min: monotone law.
       a1_err: one-sigma error of a1 [m], added to the error of Lc.
       n_adam, learning_rate, n_lm: optimiser steps (Adam, then LM).
+      closure_prior: closure constants measured by simulations, with their
+        covariance (:class:`inverse.ClosurePrior`, e.g.
+        ``ClosureCalibration.prior()``): those fields are fitted with the
+        prior as extra residual rows, so that the reported errors are the
+        posterior ones. A prior on stress_scale lifts the Sigma_c degeneracy:
+        Sigma_c and Lc then carry the simulations' error of the 1.69
+        (var ln Sigma_c = var ln(Sigma_c stress_scale) + var ln stress_scale).
     Returns:
       FitResult.
     """
@@ -674,26 +746,33 @@ def fit_flow_curves(
     sigma_c_prior = None
     if law == "monotone" and sigma_c is None:
         prior = fit_flow_curves(curves, law="brizmer", closure=closure, a1_err=a1_err,
-                                n_adam=n_adam, learning_rate=learning_rate, n_lm=n_lm)
+                                n_adam=n_adam, learning_rate=learning_rate, n_lm=n_lm,
+                                closure_prior=closure_prior)
         sigma_c = prior.sigma_c
         sigma_c_prior = prior
         if init_law is None:
             init_law = prior.law
     problem = build_problem(curves, law=law, closure=closure, free_closure=free_closure,
-                            sigma_c=sigma_c, n_knots=n_knots, mu_min=mu_min)
+                            sigma_c=sigma_c, n_knots=n_knots, mu_min=mu_min, closure_prior=closure_prior)
     starts = _start_points(problem, init_law)
     theta, r, jac = (np.asarray(a) for a in _optimise(problem, starts, jnp.asarray(learning_rate),
                                                       n_adam=n_adam, n_lm=n_lm))
     grad = jac.T @ r
     names = problem.parameter_names
-    n, p = r.size, theta.size
+    n, n_prior, p = problem.n_data, len(problem.spec.prior_fields), theta.size
     chi2 = float(r @ r)
+    chi2_prior = float(r[n:] @ r[n:])
     sigma_log, errors_given, error_model = _log_errors(curves)
-    jtj = jac.T @ jac
+    jac_data, jac_prior = jac[:n], jac[n:]
+    if not errors_given and n + n_prior > p:
+        # Estimated data errors are rescaled by the data's own reduced chi2;
+        # the prior rows keep their simulation-measured weight.
+        scale = (n + n_prior - p) / max(chi2 - chi2_prior, 1e-300)
+    else:
+        scale = 1.0
+    jtj = scale * (jac_data.T @ jac_data) + jac_prior.T @ jac_prior
     lap = _laplace(jtj, names)
     cov = lap["covariance"]
-    if not errors_given and n > p:
-        cov = cov * (chi2 / (n - p))
     err_theta = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     for name in lap["unidentified"]:
         err_theta[names.index(name)] = math.inf
@@ -703,7 +782,7 @@ def fit_flow_curves(
     for name in lap["unidentified"]:
         j = names.index(name)
         corr[j, :] = corr[:, j] = np.nan
-    decrement = float(grad @ np.linalg.pinv(jtj, rcond=_RCOND) @ grad)
+    decrement = float(grad @ np.linalg.pinv(jac.T @ jac, rcond=_RCOND) @ grad)
     converged = bool(np.isfinite(chi2) and decrement < 1e-6 * max(1.0, chi2))
 
     log_sigma_c, law_obj, closure_used = problem.unpack(jnp.asarray(theta))
@@ -752,7 +831,16 @@ def fit_flow_curves(
                    for f in problem.spec.free_closure}
 
     note = IDENTIFIABILITY_NOTE
-    if "stress_scale" in problem.spec.free_closure:
+    prior_note = ""
+    if closure_prior is not None:
+        post = ", ".join(f"{f} = {float(getattr(closure_used, f)):.4g} +- {closure_err[f]:.3g}"
+                         for f in closure_prior.fields)
+        prior_note = f" Prior on the {closure_prior.summary()}; posterior: {post}."
+    if closure_prior is not None and "stress_scale" in closure_prior.fields:
+        note += (" Here stress_scale carries a prior (below), so Sigma_c and Lc = 6 pi a1^2 Sigma_c are "
+                 "identified through it and their errors include its uncertainty "
+                 "(var ln Sigma_c = var ln(Sigma_c stress_scale) + var ln stress_scale).")
+    elif "stress_scale" in problem.spec.free_closure:
         note += " In this fit stress_scale was freed together with the other parameters."
     else:
         note += (f" Sigma_c and Lc = 6 pi a1^2 Sigma_c are quoted with stress_scale = {ss:g} held "
@@ -769,6 +857,7 @@ def fit_flow_curves(
                      sc, " (from a Brizmer fit)" if sigma_c_prior is not None else ""))
     elif sc_fixed:
         note += f" Here Sigma_c was held fixed at the given {sc:.4g} Pa."
+    note += prior_note
     identifiability = {
         "note": note,
         "identified_combination": "sigma_c_Pa * stress_scale",
@@ -797,6 +886,8 @@ def fit_flow_curves(
         chi2=chi2,
         n_points=n,
         n_parameters=p,
+        closure_prior=closure_prior,
+        chi2_prior=chi2_prior,
         error_model=error_model,
         errors_given=errors_given,
         identifiability=identifiability,
@@ -839,6 +930,8 @@ class JammingTable:
       mu_eff_lo, mu_eff_hi: mu at phi_m +- phi_m_err (0 / inf at the window's ends).
       fn: Fn = 6 pi a1^2 Sigma_12/stress_scale [N] (eq. 3.5, figure 17).
       error_model: how sigma(ln eta) was obtained.
+      fn_err: one-sigma error of fn from that of stress_scale (zeros when
+        stress_scale is taken as exact).
     """
 
     stress: np.ndarray
@@ -856,6 +949,7 @@ class JammingTable:
     mu_eff_hi: np.ndarray
     fn: np.ndarray
     error_model: str
+    fn_err: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready dict of lists (null for NaN/inf: for mu_eff_hi it means unbounded)."""
@@ -874,6 +968,7 @@ class JammingTable:
             "mu_eff_lo": _json_array(self.mu_eff_lo),
             "mu_eff_hi": _json_array(self.mu_eff_hi),
             "Fn_N": _json_array(self.fn),
+            "Fn_err_N": _json_array(self.fn_err if self.fn_err is not None else np.zeros_like(self.fn)),
             "error_model": self.error_model,
         }
         return out
@@ -1004,6 +1099,7 @@ def per_stress_jamming(
     stress_levels=None,
     sigma_c: float | None = None,
     min_phi: int = 3,
+    stress_scale_err: float = 0.0,
 ) -> JammingTable:
     """alpha0(Sigma) and phi_m(Sigma) from the data, then mu_eff and Fn (figs 12, 13, 17).
 
@@ -1024,12 +1120,16 @@ def per_stress_jamming(
         log-spaced grid over their range with the median curve's point count.
       sigma_c: if given [Pa], fills ``reduced_stress`` = Sigma_12/Sigma_c.
       min_phi: fewest volume fractions per level (levels with fewer dropped).
+      stress_scale_err: one-sigma error of closure.stress_scale (e.g. the
+        posterior of a fit with a closure prior), propagated to Fn.
     Errors: the data's errors, or the pooled scatter estimate of
     :func:`estimate_log_scatter` when absent (not rescaled per level).
     """
     _require_x64("inverse.per_stress_jamming")
     if np.any(curves.apparent):
         raise ValueError(f"{curves.source}: apparent rim values present; apply correct_rim_values first")
+    if not (math.isfinite(stress_scale_err) and stress_scale_err >= 0):
+        raise ValueError(f"stress_scale_err = {stress_scale_err!r} must be finite and >= 0")
     if min_phi < 3:
         raise ValueError(f"min_phi = {min_phi}: eq. 3.1 has two parameters, at least 3 volume fractions are needed")
     phis = curves.phi_values
@@ -1062,6 +1162,7 @@ def per_stress_jamming(
     pm_safe = np.where(invertible, pm, 0.5 * (c.phi_m_inf + c.phi_m0))
     mu, dmu, mu_lo, mu_hi = (np.asarray(a) for a in _invert_jamming(jnp.asarray(pm_safe), jnp.asarray(pm_err), c))
     nan = np.full(levels.shape, np.nan)
+    fn = 6.0 * math.pi * curves.a1**2 * levels / c.stress_scale
     return JammingTable(
         stress=levels,
         reduced_stress=levels / sigma_c if sigma_c is not None else nan,
@@ -1076,8 +1177,9 @@ def per_stress_jamming(
         mu_eff_err=np.where(invertible, np.abs(dmu) * pm_err, np.nan),
         mu_eff_lo=np.where(invertible, mu_lo, np.nan),
         mu_eff_hi=np.where(invertible, mu_hi, np.nan),
-        fn=6.0 * math.pi * curves.a1**2 * levels / c.stress_scale,
+        fn=fn,
         error_model=error_model,
+        fn_err=fn * (stress_scale_err / c.stress_scale),
     )
 
 

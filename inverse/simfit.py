@@ -31,6 +31,10 @@ this module differentiates *short windows* in forward mode:
 4. :func:`calibrate_closure`: least squares of the closure (stress_scale = the
    1.69 and/or Table 3 fields, log-transformed) against surrogate points in
    (phi, reduced stress or reduced rate), weighted by the ensemble errors.
+   ``ClosureCalibration.prior()`` hands the result, with its covariance, to
+   the rheometer fit (:class:`inverse.ClosurePrior`): the closure fits the
+   shape of the measured flow curves, the simulations supply the 1.69 that
+   turns the identified Sigma_c x 1.69 into Sigma_c and Lc, with its error.
 5. :func:`fit_contact_parameters`: Gauss-Newton (Levenberg-Marquardt damped)
    on ln(observable) at the surrogate points against target values, with the
    forward-mode Jacobian; errors from (J^T W J)^-1; a quantitative
@@ -87,6 +91,7 @@ from jaxsusp.scene import Scene
 from jaxsusp.simulate import OBSERVABLES, Params, Simulation, make_simulation
 
 from .fit import CLOSURE_FIELDS, _laplace, _require_x64
+from .prior import ClosurePrior
 
 __all__ = [
     "WRT_NAMES",
@@ -923,6 +928,30 @@ class ClosureCalibration:
     model: np.ndarray
     identifiability: dict
     converged: bool
+
+    def prior(self, scaled: bool = True, source: str = "") -> ClosurePrior:
+        """The fitted constants as a log-normal prior for :func:`inverse.fit_flow_curves`.
+
+        Covariance of ln(field) from the calibration, times max(1, chi2/dof)
+        when ``scaled`` (the default: where the closure misses the simulation
+        points by more than their errors, the unscaled error would overstate
+        what the simulations pin down). ValueError if a field was not
+        identified or ran to its bound (no finite error to carry).
+
+        Args:
+          scaled: use the chi2-scaled covariance (stderr_scaled).
+          source: description kept in the prior (default: a summary of the
+            calibration: observable, points, chi2/dof).
+        """
+        bad = [f for f, e in zip(self.free, self.stderr) if not math.isfinite(e)]
+        if bad:
+            raise ValueError(f"closure calibration: {bad} not identified by the simulation points; "
+                             "no prior can be made of it")
+        factor = (self.stderr_scaled[0] / self.stderr[0]) ** 2 if scaled and self.stderr[0] > 0 else 1.0
+        if not source:
+            source = (f"closure calibrated against {self.residuals.size} simulation points ({self.observable}), "
+                      f"chi2 = {self.chi2:.3g} for {self.dof} dof" + (", errors scaled by chi2/dof" if scaled else ""))
+        return ClosurePrior(tuple(self.free), np.asarray(self.values), np.asarray(self.covariance) * factor, source)
 
     def summary(self) -> str:
         lines = [f"closure calibration against {self.residuals.size} simulation points ({self.observable})"]
