@@ -26,7 +26,7 @@ and Lc). ``--refit`` redoes the fits and the prior from the points stored in
 the results JSON, without simulating.
 
 Usage: python benchmarks/calibrate_closure.py [--n 60] [--members 4] [--phi 0.45 0.5]
-       [--gamma 0.01 0.1 1 10 100] [--preshear 1.0] [--window 1.5] [--far-field] [--refit]
+       [--gamma 0.01 0.1 1 10 100] [--preshear 1.0] [--window 1.5] [--far-field] [--name NAME] [--refit]
 """
 from __future__ import annotations
 
@@ -121,18 +121,22 @@ def main():
     ap.add_argument("--window", type=float, default=1.5)
     ap.add_argument("--far-field", action="store_true",
                     help="FCM far field on (the paper's model); writes calibrate_closure_far_field.*")
+    ap.add_argument("--name", help="results name (default calibrate_closure[_far_field]); the prior is "
+                    "written as closure_prior<rest of the name>.json")
     ap.add_argument("--refit", action="store_true",
                     help="no simulation: refit the points stored in the results JSON (its run's arguments are kept)")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    name = "calibrate_closure_far_field" if args.far_field else "calibrate_closure"
+    name = args.name or ("calibrate_closure_far_field" if args.far_field else "calibrate_closure")
+    if not name.startswith("calibrate_closure"):
+        raise SystemExit(f"--name {name!r}: must start with 'calibrate_closure'")
     if args.refit:
         with open(os.path.join(RESULTS, name + ".json")) as fh:
             stored = json.load(fh)
         rows, run_args = stored["points"], stored["args"]
         simulated = dict(machine=stored.get("simulated_on", stored["machine"]),
                          wall_s=stored.get("simulation_wall_s", stored["wall_s"]))
-        args = argparse.Namespace(**{"far_field": args.far_field, **run_args, "refit": True})
+        args = argparse.Namespace(**{"far_field": args.far_field, **run_args, "name": name, "refit": True})
     else:
         rows = simulate(args)
         simulated = None
@@ -156,13 +160,20 @@ def main():
                          stderr_scaled=[float(v) for v in c.stderr_scaled], chi2=c.chi2, dof=c.dof, converged=c.converged,
                          identifiability={k: v for k, v in c.identifiability.items() if k in ("singular", "unidentified", "at_bound")})
         lines += [f"({key})", "", "```", c.summary(), "```", ""]
-    prior_name = name.replace("calibrate_closure", "closure_prior")
-    prior = cal["a: eta, Table 3 fixed"].prior(
-        scaled=True, source=f"benchmarks/results/{prior_name}.json: fit (a) of {name}: {model}, N = {args.n}, "
-        f"{len(rows)} points x {args.members} members, errors scaled by chi2/dof")
-    prior.to_json(os.path.join(RESULTS, prior_name + ".json"),
-                  extra={"calibration": fits["a: eta, Table 3 fixed"], "run": vars(args)})
-    lines.append(f"Prior written to results/{prior_name}.json (fit a, chi2-scaled): {prior.summary()}.")
+    # Two priors for `jaxsusp fit --closure-prior`: (c) the closure this simulator
+    # calibrates (stress_scale with its own phi_m(0), phi_m(inf), correlated), and
+    # (a) stress_scale alone with Table 3 held (what a fit keeping Table 3 needs).
+    stem = name.replace("calibrate_closure", "closure_prior")
+    for key, file in (("c: eta, phi_m(0), phi_m(inf) free", stem), ("a: eta, Table 3 fixed", stem + "_table3_fixed")):
+        try:
+            prior = cal[key].prior(scaled=True, source=f"benchmarks/results/{file}.json: fit ({key}) of {name}: "
+                                   f"{model}, N = {args.n}, {len(rows)} points x {args.members} members, "
+                                   "errors scaled by chi2/dof")
+        except ValueError as exc:
+            lines.append(f"No prior from fit ({key}): {exc}.")
+            continue
+        prior.to_json(os.path.join(RESULTS, file + ".json"), extra={"calibration": fits[key], "run": vars(args)})
+        lines.append(f"Prior written to results/{file}.json (fit {key.split(':')[0]}, chi2-scaled): {prior.summary()}.")
     lines.append("")
     wall = simulated["wall_s"] if simulated else time.perf_counter() - t0
     lines.append(f"N = {args.n}, {args.members} members per point, pre-shear {args.preshear} strain, window "

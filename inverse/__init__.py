@@ -52,6 +52,7 @@ _SIMFIT = (
     "ContactFit",
     "Ensemble",
     "GradientCheck",
+    "RheometerTargets",
     "SimulationFailure",
     "Surrogate",
     "WindowResponse",
@@ -61,6 +62,7 @@ _SIMFIT = (
     "flow_curve_surrogate",
     "params_at",
     "presheared_ensemble",
+    "rheometer_targets",
     "scene_params",
     "window_response",
 )

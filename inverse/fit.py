@@ -835,7 +835,8 @@ def fit_flow_curves(
     if closure_prior is not None:
         post = ", ".join(f"{f} = {float(getattr(closure_used, f)):.4g} +- {closure_err[f]:.3g}"
                          for f in closure_prior.fields)
-        prior_note = f" Prior on the {closure_prior.summary()}; posterior: {post}."
+        prior_note = (f" Prior: {closure_prior.values_text()} (source: {closure_prior.source or 'not given'}); "
+                      f"posterior: {post}; the prior rows' chi2 share is {chi2_prior:.3g} for {n_prior} rows.")
     if closure_prior is not None and "stress_scale" in closure_prior.fields:
         note += (" Here stress_scale carries a prior (below), so Sigma_c and Lc = 6 pi a1^2 Sigma_c are "
                  "identified through it and their errors include its uncertainty "

@@ -205,7 +205,7 @@ def make_simulation(
     dt_safety: float = 0.3,
     max_strain_step: float = 2e-3,
     gap_fraction: float = 0.5,
-    compression_fraction: float | None = None,
+    compression_fraction: float | None = 0.1,
     direct_fallback: bool = True,
     range_fraction: float = 0.4,
     accept_fraction: float = 0.75,
@@ -219,12 +219,23 @@ def make_simulation(
       cg_tol, cg_maxiter: velocity-solve tolerance and cap.
       dt_safety: fraction of the explicit stability bound used by the
         automatic step (euler without a fixed dt).
-      compression_fraction: implicit step: largest compression of a contact per
-        step, in units of max(delta, delta_c); None (default) = no such bound.
-        The linearised springs are stable at any step; what keeps gaps above
-        0.2 hr is the room-to-the-wall bound, applied before the solve with the
-        previous velocities (gap_fraction) and checked after it with the solved
-        ones (accept_fraction, step rejection). Stability suite
+      compression_fraction: implicit automatic step: largest change of the
+        overlap of an elastic contact (delta < delta_c) in one step, in units of
+        delta_c (default 0.1; None = no such bound). Without it the step
+        resolves the gaps but not the elastic contacts of low Gamma (Fn/Lc << 1,
+        delta << delta_c): they chatter open, lose their tangential history and
+        slide. Measured (benchmarks/README.md, constant_mu_rate_dependence;
+        mu = 1, phi = 0.45, N = 60): at Gamma = 0.01 the sliding fraction was
+        0.70 and eta 13.4 without the bound, 0.29 and 21.9 with 0.1, and 0.18
+        and 23.3 at a fixed dt = 5e-5 (Gamma = 1: 0.20 and 23.6 either way);
+        it costs about 2x the steps at every Gamma (the few elastic contacts
+        of high Gamma bound the step too). Plastic contacts are not bounded
+        by it. A fixed dt is not bounded either: at Gamma = 0.01 it needs
+        ~5e-5 (2e-4 still slid 0.50). The linearised springs are stable at
+        any step; what keeps gaps above 0.2 hr is the room-to-the-wall bound,
+        applied before the solve with the previous velocities (gap_fraction)
+        and checked after it with the solved ones (accept_fraction, step
+        rejection). Stability suite
         (benchmarks/results/stability.md): Gamma 1e-3..1e3, stress control,
         phi up to 0.56 at N = 100 hold the gap; phi = 0.56 at N = 40 jams (a
         rigid spanning network, Z ~ 4.2: the stress diverges under rate
@@ -527,9 +538,10 @@ def make_simulation(
     def implicit_time_step(state, p, geom):
         """Accuracy bound of the implicit step, from the previous step's velocities
         and shear rate: the flow moves by at most max_strain_step, the fastest
-        closing pair by gap_fraction of its room to the wall, and no contact
-        compresses by more than compression_fraction max(delta, delta_c) (the
-        linearised spring is stable at any step; this bounds its error)."""
+        closing pair by gap_fraction of its room to the wall, and no elastic
+        contact (delta < delta_c) compresses or opens by more than
+        compression_fraction delta_c (the linearised spring is stable at any
+        step; this bounds its error where it matters for friction)."""
         g = state.rate
         if fixed_dt is not None:
             return jnp.asarray(fixed_dt, float) / jnp.maximum(jnp.abs(g), 1e-12)
@@ -538,8 +550,12 @@ def make_simulation(
             delta = p.hr - geom.gap
             closed = geom.mask & (delta > 0)
             w = jnp.abs(_cf.normal_velocity(geom, state.v_guess, g))
-            allow = compression_fraction * jnp.maximum(delta, p.delta_c)
-            dt = jnp.minimum(dt, jnp.min(jnp.where(closed & (w > 0), allow / jnp.where(w > 0, w, 1.0), jnp.inf)))
+            # Elastic contacts only: there Fn ~ delta^(3/2) is most curved and the
+            # linearised spring overshoots, the contact chatters open and loses its
+            # tangential history (stick). Plastic contacts are left to the gap bound.
+            elastic = closed & (delta < p.delta_c) & (w > 0)
+            allow = compression_fraction * p.delta_c
+            dt = jnp.minimum(dt, jnp.min(jnp.where(elastic, allow / jnp.where(w > 0, w, 1.0), jnp.inf)))
         return dt
 
     def commit(state, u, offset, strain, time, y, v, rate, s_guess):

@@ -25,7 +25,9 @@ from jaxsusp.friction import brizmer_law
 
 HERE = os.path.dirname(__file__)
 EXAMPLE = os.path.join(HERE, "..", "data", "example_flow_curves.csv")
-SHIPPED_PRIOR = os.path.join(HERE, "..", "benchmarks", "results", "closure_prior_far_field.json")
+RESULTS = os.path.join(HERE, "..", "benchmarks", "results")
+SHIPPED_PRIOR = os.path.join(RESULTS, "closure_prior.json")  # fit (c): stress_scale, phi_m0, phi_m_inf
+SHIPPED_SS_PRIOR = os.path.join(RESULTS, "closure_prior_table3_fixed.json")  # fit (a): stress_scale alone
 SIGMA_C, LAW = 9.53, brizmer_law(0.27, 0.35)
 PHI = (0.40, 0.43, 0.45, 0.47, 0.49)
 STRESS = np.logspace(-1, np.log10(600.0), 24)
@@ -159,15 +161,18 @@ def test_calibration_prior_round_trips_through_json(tmp_path):
     np.testing.assert_allclose(back.log_covariance, scaled.log_covariance, rtol=1e-15)
 
 
-def test_shipped_far_field_prior_reads_and_is_what_the_benchmark_fitted():
-    """benchmarks/results/closure_prior_far_field.json is fit (a) of the far-field
-    calibration (calibrate_closure_far_field.json), chi2-scaled."""
-    prior = read_closure_prior(SHIPPED_PRIOR)
-    with open(SHIPPED_PRIOR.replace("closure_prior", "calibrate_closure")) as fh:
-        fit_a = json.load(fh)["fits"]["a: eta, Table 3 fixed"]
-    assert prior.fields == ("stress_scale",)
-    assert prior.values[0] == fit_a["values"][0]
-    assert prior.stderr[0] == pytest.approx(fit_a["stderr_scaled"][0], rel=1e-12)
+def test_shipped_priors_are_what_the_benchmark_fitted():
+    """benchmarks/results/closure_prior.json is fit (c) of calibrate_closure.json (stress_scale
+    with this simulator's phi_m(0), phi_m(inf), correlated), closure_prior_table3_fixed.json
+    fit (a) (stress_scale alone), both chi2-scaled."""
+    with open(os.path.join(RESULTS, "calibrate_closure.json")) as fh:
+        fits = json.load(fh)["fits"]
+    for path, key in ((SHIPPED_PRIOR, "c: eta, phi_m(0), phi_m(inf) free"), (SHIPPED_SS_PRIOR, "a: eta, Table 3 fixed")):
+        prior = read_closure_prior(path)
+        assert list(prior.fields) == fits[key]["free"]
+        np.testing.assert_array_equal(prior.values, fits[key]["values"])
+        np.testing.assert_allclose(prior.stderr, fits[key]["stderr_scaled"], rtol=1e-12)
+    assert read_closure_prior(SHIPPED_PRIOR).log_covariance[0, 2] > 0  # stress_scale and phi_m_inf correlate
 
 
 def test_unidentified_calibration_cannot_be_a_prior():
@@ -235,17 +240,17 @@ def test_fit_refuses_a_prior_of_the_wrong_type(curves):
         fit_flow_curves(curves, closure_prior={"stress_scale": (1.69, 0.1)})
 
 
-def test_cli_with_the_shipped_far_field_prior(tmp_path, capsys):
+def test_cli_with_a_shipped_prior(tmp_path, capsys):
     """``jaxsusp fit --closure-prior``: FIT.json carries the prior, Sigma_c's error includes
     it (hypot with the fit without prior, whose product it shares) and so do the per-stress
     loads; a bad prior file is a clean exit 2 that names it."""
     plain, with_prior = tmp_path / "plain.json", tmp_path / "prior.json"
     assert main([EXAMPLE, "--out", str(plain), "--quiet"]) == 0
-    assert main([EXAMPLE, "--out", str(with_prior), "--closure-prior", SHIPPED_PRIOR]) == 0
+    assert main([EXAMPLE, "--out", str(with_prior), "--closure-prior", SHIPPED_SS_PRIOR]) == 0
     text = capsys.readouterr().out
-    assert "closure prior: stress_scale = 0.3063" in text and "a factor" in text
+    prior = read_closure_prior(SHIPPED_SS_PRIOR)
+    assert f"closure prior: stress_scale = {prior.values[0]:.4g}" in text and "a factor" in text
     d0, d = json.loads(plain.read_text()), json.loads(with_prior.read_text())
-    prior = read_closure_prior(SHIPPED_PRIOR)
     assert d["closure_prior"]["fields"] == ["stress_scale"]
     assert d["sigma_c_times_stress_scale_Pa"] == pytest.approx(d0["sigma_c_times_stress_scale_Pa"], rel=1e-6)
     assert d["sigma_c_Pa"] == pytest.approx(d0["sigma_c_times_stress_scale_Pa"] / prior.values[0], rel=1e-6)
@@ -258,6 +263,19 @@ def test_cli_with_the_shipped_far_field_prior(tmp_path, capsys):
     assert main([EXAMPLE, "--out", str(tmp_path / "x.json"), "--closure-prior", str(bad)]) == 2
     assert "bad.json: not a closure prior" in capsys.readouterr().err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_cli_with_the_simulators_own_closure_flags_the_tension(tmp_path, capsys):
+    """The three-field prior (this simulator's stress_scale, phi_m(0), phi_m(inf)) on data
+    made with Table 3: the data pin phi_m_inf near Table 3's 0.546, away from the
+    simulator's 0.525, and the prior rows' chi2 share reports that tension (> 3 for 3 rows)."""
+    out = tmp_path / "fit.json"
+    assert main([EXAMPLE, "--out", str(out), "--quiet", "--closure-prior", SHIPPED_PRIOR]) == 0
+    d = json.loads(out.read_text())
+    assert d["closure_prior"]["fields"] == ["stress_scale", "phi_m0", "phi_m_inf"]
+    assert abs(d["closure_free"]["phi_m_inf"]["value"] - 0.546) < 3 * d["closure_free"]["phi_m_inf"]["err"]
+    assert d["closure_prior"]["chi2"] > 3.0
+    assert d["dof"] == d["n_points"] + 3 - d["n_parameters"]
 
 
 def test_public_names():

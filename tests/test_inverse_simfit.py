@@ -255,3 +255,66 @@ def test_stress_control_similarity_identity():
     assert check.max_rel_error < 1e-4
     j = check.jacobian[:, 0, :]
     np.testing.assert_allclose(j[:, 0], -j[:, 1], rtol=1e-6, atol=1e-9 * np.abs(j).max())
+
+
+# --------------------------------------------------------------------------- rheometer targets
+def _one_curve(viscosity_at_4pa=1.0, viscosity_at_32pa=5.0):
+    """A flow curve at phi = 0.45 in SI units: 8 stresses 0.5..64 Pa, eta0 = 0.5 Pa s, a1 = 16 um;
+    viscosity 10 eta0 except the given values [Pa s] at 4 and 32 Pa; 2 % errors."""
+    from inverse import flow_curves_from_arrays
+
+    stress = 0.5 * 2.0 ** np.arange(8)
+    eta = np.full(8, 5.0)
+    eta[3], eta[6] = viscosity_at_4pa, viscosity_at_32pa
+    return flow_curves_from_arrays(np.full(8, 0.45), stress, eta, eta0=0.5, a1=16e-6, viscosity_err=0.02 * eta)
+
+
+def test_rheometer_targets_reduce_the_chosen_points():
+    t = sf.rheometer_targets(_one_curve(7.0), 2.0, [(0.45, 4.2), (0.45, 60.0)])
+    np.testing.assert_array_equal(t.rows, [3, 7])
+    np.testing.assert_allclose(t.stress, [4.0, 64.0])
+    np.testing.assert_allclose(t.reduced_stress, [2.0, 32.0])  # Sigma_12 / Sigma_c,ref
+    np.testing.assert_allclose(t.target, [14.0, 10.0])  # eta / eta0
+    np.testing.assert_allclose(t.target_err, [0.28, 0.2])
+    scenes = t.scenes(SCENE)
+    assert [s.control for s in scenes] == ["stress", "stress"]
+    assert [s.reduced_stress for s in scenes] == [2.0, 32.0]
+    assert all(s.reduced_shear_rate is None and s.n_particles == SCENE.n_particles for s in scenes)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(points=[(0.5, 4.0)]), "no flow curve at phi = 0.5"),
+    (dict(points=[(0.45, 200.0)]), "within a factor 1.25"),
+    (dict(points=[(0.45, 4.0), (0.45, 4.1)]), "picks row 3 twice"),
+    (dict(points=[]), "at least one"),
+    (dict(points=[(0.45, -1.0)]), "must be positive"),
+    (dict(points=[0.45]), "pairs"),
+    (dict(points=[(0.45, 4.0)], sigma_c_ref=0.0), "sigma_c_ref"),
+])
+def test_rheometer_targets_bad_input(kwargs, match):
+    kwargs = {"sigma_c_ref": 2.0, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        sf.rheometer_targets(_one_curve(), kwargs["sigma_c_ref"], kwargs["points"])
+
+
+def test_simulation_fit_to_a_rheometer_point_returns_sigma_c_and_lc_in_si():
+    """End to end in SI units, common random numbers: the 'measured' viscosity at 32 Pa is
+    the simulator's own window value at Sigma_c = 3 Pa (lc_ratio 1.5 over Sigma_c,ref = 2 Pa,
+    reduced stress 16 under stress control, N = 30, 2 members); the fit to that rheometer
+    point returns Sigma_c = 3 Pa and Lc = 6 pi a1^2 3 Pa, to 3e-3 (a reversed lc_ratio
+    would give 1.33 Pa). The reported error is large (two members, a weak window
+    sensitivity): step_tol is set far below it so that the protocol itself is inverted."""
+    probe = sf.rheometer_targets(_one_curve(), 2.0, [(0.45, 32.0)])
+    base = SCENE.replace(control="stress", reduced_shear_rate=None, reduced_stress=1.0, dt=5e-4)
+    ens = sf.presheared_ensemble(probe.scenes(base)[0], 2, 0.1, seed0=70)
+    truth = sf.params_at(ens.params, ("log_lc",), np.array([math.log(1.5)]))
+    eta_s = sf.window_response(ens, truth, WINDOW, relax=RELAX, wrt=(), observables=("eta",)).value[0]
+    targets = sf.rheometer_targets(_one_curve(viscosity_at_32pa=0.5 * eta_s), 2.0, [(0.45, 32.0)])
+    assert targets.target[0] == pytest.approx(eta_s, rel=1e-12)
+    fit = sf.fit_contact_parameters([ens], targets.target, targets.target_err, wrt=("log_lc",),
+                                    window=WINDOW, relax=RELAX, max_iter=8, step_tol=1e-6, check_gradients=False)
+    sc, sc_err = targets.sigma_c(fit)
+    assert abs(sc - 3.0) < 3e-3, fit.summary()
+    lc, lc_err = targets.critical_load(fit)
+    assert lc == pytest.approx(6 * math.pi * (16e-6) ** 2 * sc, rel=1e-12)
+    assert lc_err == pytest.approx(lc * sc_err / sc, rel=1e-12)

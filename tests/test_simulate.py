@@ -270,3 +270,36 @@ def test_gap_bound_follows_the_physics_present():
     _, cs = sim.advance(st, sim.params, 0.1)
     assert bool(cs.finite) and float(cs.min_gap_over_hr) > 0
     assert int(cs.steps) < 150, int(cs.steps)
+
+
+def _sliding_fraction(sim, scene, gamma, preshear, window):
+    p = dataclasses.replace(sim.params, lc=jnp.asarray(6 * np.pi / gamma))
+    x, _ = random_packing(scene)
+    st = sim.init(x / scene.box_length)
+    for end in (preshear, preshear + window):
+        while True:
+            new, cs = sim.advance(st, p, end)
+            if not bool(cs.overflow):
+                break
+            st = sim.reallocate(st)
+        st = new
+    assert bool(cs.finite)
+    return float(cs.mean["sliding_fraction"]), int(cs.steps)
+
+
+def test_elastic_contacts_keep_their_stick_at_low_gamma():
+    """At constant mu the stick/slip statistics do not depend on Gamma between 0.01
+    (every contact elastic: Fn/Lc ~ 1e-2, delta << delta_c, Hertz force ~ delta^(3/2))
+    and 1 (plastic): converged at a fixed step 5e-5, the sliding fraction is 0.18 and
+    0.19 (N = 60, benchmarks/results/constant_mu_rate_dependence*.md). The automatic
+    step reproduces that because it bounds the overlap change of elastic contacts
+    (compression_fraction = 0.1 of delta_c). Without that bound (the step as it was) the
+    elastic contacts chatter open, lose their tangential history and slide (0.70 at
+    N = 60, eta 43 % low). N = 40, mu = 1, phi = 0.45, one packing, 0.5 strain after a
+    0.5 pre-shear (measured: 0.27 with the bound, 0.64 without, 0.22 at Gamma = 1)."""
+    scene = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=1000)
+    low, _ = _sliding_fraction(make_simulation(scene), scene, 0.01, 0.5, 0.5)
+    plastic, _ = _sliding_fraction(make_simulation(scene), scene, 1.0, 0.5, 0.5)
+    unbounded, _ = _sliding_fraction(make_simulation(scene, compression_fraction=None), scene, 0.01, 0.5, 0.5)
+    assert abs(low - plastic) < 0.1, (low, plastic)
+    assert unbounded > plastic + 0.3, (unbounded, plastic)  # the defect the bound removes
