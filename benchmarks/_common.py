@@ -59,6 +59,37 @@ def advance_to(sim, state, params, strain_end, max_reallocations: int = 3):
                        f"(advance to strain {strain_end})")
 
 
+def rate_ensemble_point(sim, scene, gamma, members, preshear, window, observables):
+    """Ensemble means of ``observables`` at reduced shear rate gamma (Lc = 6 pi / Gamma).
+
+    Members are independent packings (seeds 1000, 1001, ...), each sheared
+    ``preshear`` strain and then averaged over ``window`` strain.
+    Returns (means, standard errors of the mean, smallest gap/hr, window steps per member).
+    """
+    import dataclasses
+    import math
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxsusp.packing import random_packing
+
+    p = dataclasses.replace(sim.params, lc=jnp.asarray(6 * math.pi / gamma))
+    vals, gmin, steps = [], math.inf, 0
+    for m in range(members):
+        x, _ = random_packing(scene.replace(seed=1000 + m))
+        st = sim.init(x / scene.box_length)
+        _, st, _ = advance_to(sim, st, p, preshear)
+        _, st, cs = advance_to(sim, st, p, preshear + window)
+        if not bool(cs.finite):
+            raise RuntimeError(f"Gamma {gamma:g} member {m}: non-finite state")
+        vals.append([float(cs.mean[o]) for o in observables])
+        gmin = min(gmin, float(cs.min_gap_over_hr))
+        steps += int(cs.steps)
+    v = np.asarray(vals)
+    return v.mean(0), v.std(0, ddof=1) / math.sqrt(members), gmin, steps / members
+
+
 def block(tree):
     """Wait for every array of a pytree (honest wall times under async dispatch)."""
     import jax

@@ -41,38 +41,18 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-import dataclasses  # noqa: E402
 import math  # noqa: E402
 
-import jax.numpy as jnp  # noqa: E402
 
-from _common import RESULTS, advance_to, peak_rss_mb, write  # noqa: E402
+from _common import RESULTS, peak_rss_mb, rate_ensemble_point, write  # noqa: E402
 from inverse import simfit as sf  # noqa: E402
 from jaxsusp.closure import TABLE3  # noqa: E402
 from jaxsusp.friction import brizmer_law  # noqa: E402
-from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
 
 OBS = ("eta", "mu_mean", "eta_contact", "reduced_stress")
 LAW = (0.27, 0.35)  # Brizmer mu_inf, exponent (eq. 2.11; the paper's fit)
-
-
-def point(sim, scene, gamma, members, preshear, window):
-    """Member means of OBS over the window at reduced shear rate gamma (Lc = 6 pi / Gamma)."""
-    p = dataclasses.replace(sim.params, lc=jnp.asarray(6 * math.pi / gamma))
-    vals, gmin = [], math.inf
-    for m in range(members):
-        x, _ = random_packing(scene.replace(seed=1000 + m))
-        st = sim.init(x / scene.box_length)
-        _, st, _ = advance_to(sim, st, p, preshear)
-        _, st, cs = advance_to(sim, st, p, preshear + window)
-        if not bool(cs.finite):
-            raise RuntimeError(f"Gamma {gamma:g} member {m}: non-finite state")
-        vals.append([float(cs.mean[o]) for o in OBS])
-        gmin = min(gmin, float(cs.min_gap_over_hr))
-    v = np.asarray(vals)
-    return v.mean(0), v.std(0, ddof=1) / math.sqrt(members), gmin
 
 
 def scene_for(phi, args):
@@ -88,7 +68,7 @@ def simulate(args):
         sim = make_simulation(scene)
         for g in args.gamma:
             t = time.perf_counter()
-            mean, err, gmin = point(sim, scene, g, args.members, args.preshear, args.window)
+            mean, err, gmin, _ = rate_ensemble_point(sim, scene, g, args.members, args.preshear, args.window, OBS)
             m, e = dict(zip(OBS, mean)), dict(zip(OBS, err))
             rows.append(dict(phi=float(phi), Gamma=float(g), reduced_stress=float(m["reduced_stress"]),
                              eta=float(m["eta"]), eta_err=float(e["eta"]), mu_mean=float(m["mu_mean"]),

@@ -24,7 +24,6 @@ Usage: python benchmarks/constant_mu_rate_dependence.py [--n 60] [--members 3] [
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import time
 
@@ -32,11 +31,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
-from _common import advance_to, peak_rss_mb, write  # noqa: E402
-from jaxsusp.packing import random_packing  # noqa: E402
+from _common import peak_rss_mb, rate_ensemble_point, write  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
 
@@ -67,24 +63,11 @@ def main():
         sim = make_simulation(scene, **sim_kw)
         for g in args.gamma:
             t = time.perf_counter()
-            p = dataclasses.replace(sim.params, lc=jnp.asarray(6 * math.pi / g))
-            vals, gmin, steps = [], math.inf, 0
-            for m in range(args.members):
-                x, _ = random_packing(scene.replace(seed=1000 + m))
-                st = sim.init(x / scene.box_length)
-                _, st, _ = advance_to(sim, st, p, args.preshear)
-                _, st, cs = advance_to(sim, st, p, args.preshear + args.window)
-                if not bool(cs.finite):
-                    raise RuntimeError(f"mu {mu:g} Gamma {g:g} member {m}: non-finite state")
-                vals.append([float(cs.mean[o]) for o in OBS])
-                gmin = min(gmin, float(cs.min_gap_over_hr))
-                steps += int(cs.steps)
-            v = np.asarray(vals)
-            mean, err = v.mean(0), v.std(0, ddof=1) / math.sqrt(args.members)
+            mean, err, gmin, steps = rate_ensemble_point(sim, scene, g, args.members, args.preshear, args.window, OBS)
             row = dict(mu=mu, Gamma=g, min_gap_over_hr=gmin, wall_s=time.perf_counter() - t)
             row.update({o: float(mean[k]) for k, o in enumerate(OBS)})
             row.update({o + "_err": float(err[k]) for k, o in enumerate(OBS)})
-            row["steps_per_member"] = steps / args.members
+            row["steps_per_member"] = steps
             rows.append(row)
             print(f"mu {mu:g} Gamma {g:g}: eta {row['eta']:.4g} +- {row['eta_err']:.2g}, sliding "
                   f"{row['sliding_fraction']:.2f}, plastic {row['frac_plastic']:.2f}, {row['wall_s']:.0f} s", flush=True)

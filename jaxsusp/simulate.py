@@ -206,6 +206,7 @@ def make_simulation(
     max_strain_step: float = 2e-3,
     gap_fraction: float = 0.5,
     compression_fraction: float | None = 0.1,
+    compression_force_fraction: float = 0.2,
     direct_fallback: bool = True,
     range_fraction: float = 0.4,
     accept_fraction: float = 0.75,
@@ -226,12 +227,13 @@ def make_simulation(
         delta << delta_c): they chatter open, lose their tangential history and
         slide. Measured (benchmarks/README.md, constant_mu_rate_dependence;
         mu = 1, phi = 0.45, N = 60): at Gamma = 0.01 the sliding fraction was
-        0.70 and eta 13.4 without the bound, 0.29 and 21.9 with 0.1, and 0.18
-        and 23.3 at a fixed dt = 5e-5 (Gamma = 1: 0.20 and 23.6 either way);
-        it costs about 2x the steps at every Gamma (the few elastic contacts
-        of high Gamma bound the step too). Plastic contacts are not bounded
-        by it. A fixed dt is not bounded either: at Gamma = 0.01 it needs
-        ~5e-5 (2e-4 still slid 0.50). The linearised springs are stable at
+        0.70 and eta 13.4 without the bound, 0.30 and 20.9 with 0.1 (0.20
+        with 0.02, at 3x the steps), and 0.18 and 23.3 at a fixed dt = 5e-5
+        (Gamma = 1: 0.20 and 23.4-23.7 either way, at the same steps);
+        only load-bearing elastic contacts count (compression_force_fraction).
+        Plastic contacts are not bounded by it. A fixed dt is not bounded
+        either: at Gamma = 0.01 it needs ~5e-5 (2e-4 still slid 0.50).
+        The linearised springs are stable at
         any step; what keeps gaps above 0.2 hr is the room-to-the-wall bound,
         applied before the solve with the previous velocities (gap_fraction)
         and checked after it with the solved ones (accept_fraction, step
@@ -243,6 +245,14 @@ def make_simulation(
         gives eta within 0.08 % of the reference over a 0.05-strain window;
         the error is irregular above dt ~ 1e-4 and first order only below
         (benchmarks/results/error_vs_runtime.md).
+      compression_force_fraction: the elastic-contact bound applies to contacts
+        whose Fn exceeds this fraction of the mean contact force (default 0.2).
+        At high Gamma the few elastic contacts are weak ones; bounding the step
+        by all of them (0) gave 5x the steps on the LF-DEM scene (N = 200,
+        Gamma = 1: 5232 against 1039 without the bound, eta unchanged within
+        its noise); 0.2 gives 1055. At Gamma = 0.1 (mu = 1, N = 60) 0.5 left
+        the sliding fraction at 0.28 (eta 20.6 +- 0.3), 0.2 at 0.215 (23.1),
+        0 at 0.20 (24.0); Gamma = 1: 0.20, eta 23.3.
       max_strain_step: largest strain increment of one step (automatic steps).
       gap_fraction: largest fraction of its room to the wall (gap - 0.2 hr)
         that a closing pair may use in one step (automatic steps).
@@ -550,10 +560,15 @@ def make_simulation(
             delta = p.hr - geom.gap
             closed = geom.mask & (delta > 0)
             w = jnp.abs(_cf.normal_velocity(geom, state.v_guess, g))
-            # Elastic contacts only: there Fn ~ delta^(3/2) is most curved and the
+            # Elastic contacts: there Fn ~ delta^(3/2) is most curved and the
             # linearised spring overshoots, the contact chatters open and loses its
             # tangential history (stick). Plastic contacts are left to the gap bound.
-            elastic = closed & (delta < p.delta_c) & (w > 0)
+            # Only those that carry load (Fn above compression_force_fraction of the mean
+            # contact force): at high Gamma the few elastic contacts are the weak ones,
+            # and bounding the step by them would multiply its cost for nothing.
+            fn = jnp.where(closed, _law.normal_force(jnp.where(closed, delta, 0.0), p.lc, p.delta_c, p.hr, p.nu), 0.0)
+            mean_fn = jnp.sum(fn) / jnp.maximum(jnp.sum(closed), 1)
+            elastic = closed & (delta < p.delta_c) & (w > 0) & (fn > compression_force_fraction * mean_fn)
             allow = compression_fraction * p.delta_c
             dt = jnp.minimum(dt, jnp.min(jnp.where(elastic, allow / jnp.where(w > 0, w, 1.0), jnp.inf)))
         return dt

@@ -296,7 +296,8 @@ def test_elastic_contacts_keep_their_stick_at_low_gamma():
     (compression_fraction = 0.1 of delta_c). Without that bound (the step as it was) the
     elastic contacts chatter open, lose their tangential history and slide (0.70 at
     N = 60, eta 43 % low). N = 40, mu = 1, phi = 0.45, one packing, 0.5 strain after a
-    0.5 pre-shear (measured: 0.27 with the bound, 0.64 without, 0.22 at Gamma = 1)."""
+    0.5 pre-shear (measured with the bound on every elastic contact: 0.27, without it
+    0.64, at Gamma = 1 0.22)."""
     scene = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=1000)
     low, _ = _sliding_fraction(make_simulation(scene), scene, 0.01, 0.5, 0.5)
     plastic, _ = _sliding_fraction(make_simulation(scene), scene, 1.0, 0.5, 0.5)
