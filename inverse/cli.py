@@ -42,7 +42,7 @@ def build_parser(prog: str = "jaxsusp fit") -> argparse.ArgumentParser:
                         help="closure constants to fit too (e.g. stress_scale: shows the degeneracy)")
     parser.add_argument("--closure-prior", metavar="PRIOR.json",
                         help="closure constants measured by simulations, with errors (inverse.ClosurePrior JSON, "
-                        "e.g. benchmarks/results/closure_prior_far_field.json): fitted with that prior, so "
+                        "e.g. benchmarks/results/closure_prior.json): fitted with that prior, so "
                         "Sigma_c and Lc carry the error of the simulated stress_scale (the 1.69)")
     parser.add_argument("--mr-window", type=int, default=7,
                         help="points per local quadratic fit of the Mooney-Rabinowitsch slope")

@@ -20,7 +20,7 @@ Sources: :meth:`inverse.simfit.ClosureCalibration.prior` (a closure calibrated
 against simulation points, its covariance scaled by chi2/dof when the closure
 misses them), :meth:`ClosurePrior.from_errors` (a published value with an
 error), and :func:`read_closure_prior` (the JSON that ``to_json`` writes, e.g.
-``benchmarks/results/closure_prior_far_field.json``; ``jaxsusp fit
+``benchmarks/results/closure_prior.json``; ``jaxsusp fit
 --closure-prior``).
 """
 from __future__ import annotations

@@ -232,12 +232,11 @@ def make_simulation(
         (Gamma = 1: 0.20 and 23.4-23.7 either way, at the same steps);
         only load-bearing elastic contacts count (compression_force_fraction).
         Plastic contacts are not bounded by it. A fixed dt is not bounded
-        either: at Gamma = 0.01 it needs ~5e-5 (2e-4 still slid 0.50).
-        The linearised springs are stable at
-        any step; what keeps gaps above 0.2 hr is the room-to-the-wall bound,
-        applied before the solve with the previous velocities (gap_fraction)
-        and checked after it with the solved ones (accept_fraction, step
-        rejection). Stability suite
+        either: at Gamma = 0.01 it needs ~5e-5 (2e-4 still slid 0.50). The
+        linearised springs are stable at any step; what keeps gaps above 0.2 hr
+        is the room-to-the-wall bound, applied before the solve with the
+        previous velocities (gap_fraction) and checked after it with the
+        solved ones (accept_fraction, step rejection). Stability suite
         (benchmarks/results/stability.md): Gamma 1e-3..1e3, stress control,
         phi up to 0.56 at N = 100 hold the gap; phi = 0.56 at N = 40 jams (a
         rigid spanning network, Z ~ 4.2: the stress diverges under rate
