@@ -39,26 +39,6 @@ def write(name: str, payload: dict, table: str) -> None:
     print(table)
 
 
-def advance_to(sim, state, params, strain_end, max_reallocations: int = 3):
-    """``sim.advance`` with the neighbour-buffer overflow handled outside jit.
-
-    On overflow the START state is reallocated (new pair capacity: the next call
-    compiles again) and the call redone from it, so nothing is lost. Reallocation
-    sizes the buffer from the start positions; if the overflow persists after
-    ``max_reallocations`` tries a RuntimeError is raised rather than looping.
-
-    Returns (start, end, stats): ``start`` is ``state`` or its reallocation; reuse
-    it for further calls that must begin from the same configuration.
-    """
-    for _ in range(max_reallocations + 1):
-        end, cs = sim.advance(state, params, strain_end)
-        if not bool(cs.overflow):
-            return state, end, cs
-        state = sim.reallocate(state)
-    raise RuntimeError(f"neighbour buffer still overflows after {max_reallocations} reallocations "
-                       f"(advance to strain {strain_end})")
-
-
 def rate_ensemble_point(sim, scene, gamma, members, preshear, window, observables):
     """Ensemble means of ``observables`` at reduced shear rate gamma (Lc = 6 pi / Gamma).
 
@@ -72,6 +52,7 @@ def rate_ensemble_point(sim, scene, gamma, members, preshear, window, observable
     import jax.numpy as jnp
     import numpy as np
 
+    from jaxsusp.neighbours import advance_until
     from jaxsusp.packing import random_packing
 
     p = dataclasses.replace(sim.params, lc=jnp.asarray(6 * math.pi / gamma))
@@ -79,8 +60,8 @@ def rate_ensemble_point(sim, scene, gamma, members, preshear, window, observable
     for m in range(members):
         x, _ = random_packing(scene.replace(seed=1000 + m))
         st = sim.init(x / scene.box_length)
-        _, st, _ = advance_to(sim, st, p, preshear)
-        _, st, cs = advance_to(sim, st, p, preshear + window)
+        _, st, _ = advance_until(sim, st, p, preshear)
+        _, st, cs = advance_until(sim, st, p, preshear + window)
         if not bool(cs.finite):
             raise RuntimeError(f"Gamma {gamma:g} member {m}: non-finite state")
         vals.append([float(cs.mean[o]) for o in observables])

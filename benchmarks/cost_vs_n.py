@@ -19,16 +19,13 @@ import numpy as np  # noqa: E402
 from _common import peak_rss_mb, write  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
+from jaxsusp.neighbours import advance_until, capacity  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
 
 
 def advance(sim, st, target):
-    while True:
-        new, cs = sim.advance(st, sim.params, target)
-        if bool(cs.overflow):
-            st = sim.reallocate(st)
-            continue
-        return new, cs
+    _, new, cs = advance_until(sim, st, sim.params, target)
+    return new, cs
 
 
 def main():
@@ -49,7 +46,7 @@ def main():
         st, cs = advance(sim, st, 0.05 + args.strain)
         jax.block_until_ready(st.u)
         wall = time.perf_counter() - t0
-        out.append(dict(N=n, steps=int(cs.steps), ms_per_step=1e3 * wall / int(cs.steps), us_per_particle_step=1e6 * wall / int(cs.steps) / n, cg_iterations_max=int(cs.max_iterations), pairs=int(st.nbrs.idx.shape[1])))
+        out.append(dict(N=n, steps=int(cs.steps), ms_per_step=1e3 * wall / int(cs.steps), us_per_particle_step=1e6 * wall / int(cs.steps) / n, cg_iterations_max=int(cs.max_iterations), pairs=capacity(st.nbrs)))
         print(out[-1], flush=True)
     ns = np.array([r["N"] for r in out], float)
     ms = np.array([r["ms_per_step"] for r in out])

@@ -72,13 +72,14 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from _common import RESULTS, advance_to, block, peak_rss_mb, write  # noqa: E402
+from _common import RESULTS, block, peak_rss_mb, write  # noqa: E402
+from jaxsusp.neighbours import advance_until  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
 from jaxsusp.stats import block_average  # noqa: E402
 
-GAP_FLOOR = 0.2  # the asperity wall keeps s > 0.2 hr (DESIGN.md)
+GAP_FLOOR = 0.2  # the asperity wall keeps s > 0.2 hr (docs/physics.md, "Contact law")
 
 
 def advance_pieces(sim, start, strain_end, piece, budget_s):
@@ -99,7 +100,7 @@ def advance_pieces(sim, start, strain_end, piece, budget_s):
     for k in range(n):
         target = strain_end if k == n - 1 else g0 + (k + 1) * piece
         t0 = time.perf_counter()
-        st0, st_new, cs = advance_to(sim, st, p, target)
+        st0, st_new, cs = advance_until(sim, st, p, target)
         block((st_new, cs))
         dwall = time.perf_counter() - t0
         if st0 is not st:
@@ -107,7 +108,7 @@ def advance_pieces(sim, start, strain_end, piece, budget_s):
                 start = st0
             # A reallocation recompiled: time the call again.
             t0 = time.perf_counter()
-            _, st_new, cs = advance_to(sim, st0, p, target)
+            _, st_new, cs = advance_until(sim, st0, p, target)
             block((st_new, cs))
             dwall = time.perf_counter() - t0
         wall += dwall
@@ -133,7 +134,7 @@ def timed_window(sim, start, strain_end, piece, budget_s, min_total_s=3.0, max_r
 
     Returns (start, summary, best_wall_s, compile_s, repeats)."""
     t0 = time.perf_counter()
-    start, _, cs = advance_to(sim, start, sim.params, float(start.strain) + 1e-6)
+    start, _, cs = advance_until(sim, start, sim.params, float(start.strain) + 1e-6)
     block(cs)
     compile_s = time.perf_counter() - t0
     walls = []
@@ -181,7 +182,7 @@ def presheared_state(base, preshear):
     sim = make_simulation(base.replace(integrator="implicit", dt=None))
     st = sim.init(x / base.box_length)
     t0 = time.perf_counter()
-    _, st, cs = advance_to(sim, st, sim.params, preshear)
+    _, st, cs = advance_until(sim, st, sim.params, preshear)
     block(st)
     if not bool(cs.finite):
         raise RuntimeError("the pre-shear run is not finite")
@@ -288,7 +289,7 @@ def statistical(base, start, total, discard, windows_wanted, chunk=0.01):
     p = sim.params
     g0 = float(start.strain)
     t0 = time.perf_counter()
-    start, _, cs = advance_to(sim, start, p, g0 + 1e-6)
+    start, _, cs = advance_until(sim, start, p, g0 + 1e-6)
     block(cs)
     compile_s = time.perf_counter() - t0
     st = start
@@ -296,7 +297,7 @@ def statistical(base, start, total, discard, windows_wanted, chunk=0.01):
     n_chunks = int(round(total / chunk))
     for k in range(n_chunks):
         t1 = time.perf_counter()
-        _, st, cs = advance_to(sim, st, p, g0 + (k + 1) * chunk)
+        _, st, cs = advance_until(sim, st, p, g0 + (k + 1) * chunk)
         block(st)
         walls.append(time.perf_counter() - t1)
         if not bool(cs.finite):

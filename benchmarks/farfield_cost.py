@@ -19,7 +19,8 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from _common import advance_to, write  # noqa: E402
+from _common import write  # noqa: E402
+from jaxsusp.neighbours import advance_until  # noqa: E402
 
 from jaxsusp import fcm, neighbours, packing, simulate  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
@@ -51,11 +52,11 @@ def measure(scene, strain_warm, strain_run):
     sim = simulate.make_simulation(scene)
     st0 = sim.init(positions / scene.box_length)
     t0 = time.perf_counter()
-    st0, st1, cs = advance_to(sim, st0, sim.params, strain_warm)  # compile + warm-up
+    st0, st1, cs = advance_until(sim, st0, sim.params, strain_warm)  # compile + warm-up
     jax.block_until_ready(st1.u)
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _, st2, cs = advance_to(sim, st1, sim.params, strain_warm + strain_run)
+    _, st2, cs = advance_until(sim, st1, sim.params, strain_warm + strain_run)
     jax.block_until_ready(st2.u)
     wall = time.perf_counter() - t0
     steps = int(cs.steps)

@@ -12,7 +12,7 @@ paper's phi = 0.5 scene on the same grids (window of tol 1e-6).
 
 Part 2 (accuracy setting): fcm_solver(tol) with n_grid = grid_for_accuracy(...)
 for the paper's scene (L = 16, bidisperse a = 1 / 1.4 at equal volume
-fractions phi/2: 245 + 89 = 334 spheres, phi = 0.50, DESIGN.md "Scene"), on a
+fractions phi/2: 245 + 89 = 334 spheres, phi = 0.50, paper section 2.1), on a
 Lees-Edwards offset s = 0.3: iterations of the stresslet (rigidity) solve, FFT
 round trips, wall time per solve, and the error of the particle velocities
 against the tol = 1e-8 solution; for forces only (contact-like random forces),

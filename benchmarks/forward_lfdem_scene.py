@@ -5,7 +5,7 @@ stiffness ~6000 F0/a1, about LF-DEM's kn = 5000), lubrication + contacts,
 2 strain units. Prints wall time (compile excluded and included), steps,
 strain per second, CG iterations and peak memory; writes
 results/forward_lfdem_scene.{json,md}. LF-DEM takes about 40 s for this on a
-2-core machine like ours (DESIGN.md).
+2-core machine like ours (measured; benchmarks/README.md).
 
 Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200]
 """
@@ -19,6 +19,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from _common import peak_rss_mb, write  # noqa: E402
+from jaxsusp.neighbours import advance_until, capacity  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
@@ -46,15 +47,13 @@ def main():
     etas = []
     t1 = time.perf_counter()
     target = 1e-4
+    width = capacity(st.nbrs)
     while target < args.strain - 1e-12:
         target = min(target + chunk, args.strain)
-        new, cs = sim.advance(st, sim.params, target)
-        if bool(cs.overflow):
-            st = sim.reallocate(st)
-            print(f"  neighbour buffer overflow: reallocated to {st.nbrs.idx.shape[1]} pair slots", flush=True)
-            target -= chunk
-            continue
-        st = new
+        start, st, cs = advance_until(sim, st, sim.params, target)
+        if capacity(start.nbrs) != width:
+            width = capacity(start.nbrs)
+            print(f"  neighbour buffer overflow: reallocated to {width} pair slots", flush=True)
         steps += int(cs.steps)
         print(f"  strain {target:.3f}: {int(cs.steps)} steps, max CG iterations {int(cs.max_iterations)}, "
               f"eta {float(cs.mean['eta']):.3g}, Z {float(cs.mean['contact_number']):.2f}, "

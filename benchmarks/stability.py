@@ -56,7 +56,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _common import RESULTS, advance_to, block, peak_rss_mb, write  # noqa: E402
+from _common import RESULTS, block, peak_rss_mb, write  # noqa: E402
+from jaxsusp.neighbours import advance_until  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import FRICTION_LAWS, Scene  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
@@ -140,7 +141,7 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
         while target < strain - 1e-12:
             target = min(target + chunk, strain)
             t0 = time.perf_counter()
-            _, st_new, cs = advance_to(sim, st, p, target)
+            _, st_new, cs = advance_until(sim, st, p, target)
             block(cs)
             dt_wall = time.perf_counter() - t0
             if first:  # the first chunk includes the compilation (if this group is new)
@@ -206,7 +207,7 @@ def run_case(sims, name, category, kw, strain, chunk, jvp_window, budget, jvp_dt
             end = reached + jvp_window
             if jvp_dt is not None:  # a fixed step: the step sequence no longer depends on Lc
                 sim, p = sims.get(scene.replace(dt=jvp_dt))
-            st, _, cs_w = advance_to(sim, st, p, end)  # also settles the neighbour capacity
+            st, _, cs_w = advance_until(sim, st, p, end)  # also settles the neighbour capacity
 
             def eta_of_lc(lc):
                 _, cs = sim.advance(st, dataclasses.replace(p, lc=lc), end)

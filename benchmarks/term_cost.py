@@ -39,7 +39,8 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from _common import advance_to, block, peak_rss_mb, write  # noqa: E402
+from _common import block, peak_rss_mb, write  # noqa: E402
+from jaxsusp.neighbours import advance_until  # noqa: E402
 from jaxsusp import neighbours as nb  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
@@ -70,7 +71,7 @@ def common_configuration(base, preshear):
     x, _ = random_packing(base)
     st = sim.init(x / base.box_length)
     t0 = time.perf_counter()
-    _, st, cs = advance_to(sim, st, sim.params, preshear)
+    _, st, cs = advance_until(sim, st, sim.params, preshear)
     block(st)
     if not bool(cs.finite):
         raise RuntimeError("pre-shear went non-finite")
@@ -90,11 +91,11 @@ def measure(scene, x, window, warmup=0.01):
     solve_s = best_of(ev_fn, 10)
     ev = ev_fn()
     t0 = time.perf_counter()
-    _, st, cs = advance_to(sim, st, sim.params, warmup)
+    _, st, cs = advance_until(sim, st, sim.params, warmup)
     block(st)
     warm_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _, st2, cs = advance_to(sim, st, sim.params, warmup + window)
+    _, st2, cs = advance_until(sim, st, sim.params, warmup + window)
     block(st2)
     wall = time.perf_counter() - t0
     steps = int(cs.steps)

@@ -6,7 +6,7 @@ is block-averaged over the steady window; eq. 3.1, eta = alpha0/(1 - phi/phi_m)^
 is fitted per mu and phi_m compared with published values for
 lubrication-plus-contact models:
   Mari, Seto, Morris & Denn 2014 (J. Rheol. 58, 1693): phi_m ~ 0.66 (mu = 0),
-  ~ 0.58 (mu = 1) (shared/reference/README.md: "as recalled");
+  ~ 0.58 (mu = 1) (values as recalled, not checked against the publication);
 and with the paper's closure (Table 3, which includes the far field):
   phi_m(0) = 0.700, phi_m(1) = 0.566 (closure.phi_m).
 

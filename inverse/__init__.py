@@ -9,25 +9,43 @@ Closure constants measured by simulations enter that fit as a prior with their
 errors (:class:`ClosurePrior`), which is how Sigma_c and Lc get an error bar
 that includes the simulations' error of the 1.69.
 
-Simulation path (:mod:`inverse.simfit`): ensembles of pre-sheared states,
-forward-mode derivatives of short windows (checked against finite differences
-with common random numbers), the closure's own constants (the 1.69, Table 3)
-calibrated against simulation points, and Lc, delta_c/hr fitted to targets.
-Its names are imported lazily (``inverse.simfit`` pulls in the simulator and
+Simulation path (gathered in :mod:`inverse.simfit`): ensembles of pre-sheared
+states, forward-mode derivatives of short windows (checked against finite
+differences with common random numbers), the closure's own constants (the
+1.69, Table 3) calibrated against simulation points, and Lc, delta_c/hr fitted
+to targets. Its names are imported lazily (they pull in the simulator and
 jax-md, which the closure path does not need).
+
+Modules, one concept each:
+
+* closure path: :mod:`~inverse.flowcurve` (flow-curve data, CSV),
+  :mod:`~inverse.errors` (error model of ln eta), :mod:`~inverse.rheometry`
+  (parallel plate, settling), :mod:`~inverse.prior` (closure prior),
+  :mod:`~inverse.problem` (the closure model as a least-squares problem),
+  :mod:`~inverse.fit` (the fit), :mod:`~inverse.result` (its result),
+  :mod:`~inverse.jamming` (per-stress eq. 3.1), :mod:`~inverse.synthetic`
+  (synthetic flow curves), :mod:`~inverse.report` (figures),
+  :mod:`~inverse.jsonio` (JSON numbers);
+* simulation path: :mod:`~inverse.ensemble`, :mod:`~inverse.window`,
+  :mod:`~inverse.surrogate`, :mod:`~inverse.targets`,
+  :mod:`~inverse.calibration`, :mod:`~inverse.contact_fit`.
+
+The least-squares core they share (Levenberg-Marquardt, Laplace errors) is
+:mod:`jaxsusp.least_squares`.
 """
-from .fit import (
-    CLOSURE_FIELDS as CLOSURE_FIELDS,
-    IDENTIFIABILITY_NOTE as IDENTIFIABILITY_NOTE,
-    FitResult as FitResult,
-    FlowCurveProblem as FlowCurveProblem,
+from .errors import estimate_log_scatter as estimate_log_scatter
+from .fit import fit_flow_curves as fit_flow_curves
+from .jamming import (
     JammingTable as JammingTable,
-    build_problem as build_problem,
-    estimate_log_scatter as estimate_log_scatter,
-    fit_flow_curves as fit_flow_curves,
     per_stress_jamming as per_stress_jamming,
-    simulate_flow_curves as simulate_flow_curves,
 )
+from .problem import (
+    IDENTIFIABILITY_NOTE as IDENTIFIABILITY_NOTE,
+    FlowCurveProblem as FlowCurveProblem,
+    build_problem as build_problem,
+)
+from .result import FitResult as FitResult
+from .synthetic import simulate_flow_curves as simulate_flow_curves
 from .flowcurve import (
     FlowCurves as FlowCurves,
     flow_curves_from_arrays as flow_curves_from_arrays,
@@ -35,6 +53,7 @@ from .flowcurve import (
     write_flow_curves as write_flow_curves,
 )
 from .prior import (
+    CLOSURE_FIELDS as CLOSURE_FIELDS,
     ClosurePrior as ClosurePrior,
     read_closure_prior as read_closure_prior,
 )
@@ -47,32 +66,34 @@ from .rheometry import (
     shields_number as shields_number,
 )
 
-_SIMFIT = (
-    "ClosureCalibration",
-    "ContactFit",
-    "Ensemble",
-    "GradientCheck",
-    "RheometerTargets",
-    "SimulationFailure",
-    "Surrogate",
-    "WindowResponse",
-    "calibrate_closure",
-    "finite_difference_check",
-    "fit_contact_parameters",
-    "flow_curve_surrogate",
-    "params_at",
-    "presheared_ensemble",
-    "rheometer_targets",
-    "scene_params",
-    "window_response",
-)
+# Simulation-path names, imported lazily: name -> module.
+_LAZY = {
+    "ClosureCalibration": "calibration",
+    "calibrate_closure": "calibration",
+    "ContactFit": "contact_fit",
+    "fit_contact_parameters": "contact_fit",
+    "Ensemble": "ensemble",
+    "SimulationFailure": "ensemble",
+    "presheared_ensemble": "ensemble",
+    "scene_params": "ensemble",
+    "Surrogate": "surrogate",
+    "flow_curve_surrogate": "surrogate",
+    "RheometerTargets": "targets",
+    "rheometer_targets": "targets",
+    "GradientCheck": "window",
+    "WindowResponse": "window",
+    "finite_difference_check": "window",
+    "params_at": "window",
+    "window_response": "window",
+}
+_SIMFIT = tuple(sorted(_LAZY))
 
 
 def __getattr__(name):
-    if name in _SIMFIT:
-        from . import simfit
+    if name in _LAZY:
+        import importlib
 
-        return getattr(simfit, name)
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module 'inverse' has no attribute {name!r}")
 
 

@@ -9,6 +9,10 @@ Shields-number flags (eq. 4.1) where the density difference is known, the
 joint closure fit of Sigma_c and mu(Fn) (eqs. 3.1-3.5), the per-stress
 alpha0/phi_m/mu_eff table (figures 12, 13, 17); writes FIT.json, prints a
 summary, optionally figures. Exit status 0 on success, 2 on bad input.
+
+:func:`jaxsusp_main` is the ``jaxsusp`` console script: the one place where the
+two packages' command lines meet (``run`` -> :func:`jaxsusp.cli.run_main`,
+``fit`` -> :func:`main`), so that the simulator never imports this package.
 """
 from __future__ import annotations
 
@@ -19,7 +23,10 @@ import sys
 import jax
 import numpy as np
 
-__all__ = ["build_parser", "main"]
+__all__ = ["USAGE", "build_parser", "jaxsusp_main", "main"]
+
+#: Usage line of the ``jaxsusp`` console script.
+USAGE = "usage: jaxsusp {run,fit} ...   (jaxsusp run --help, jaxsusp fit --help)"
 
 
 def build_parser(prog: str = "jaxsusp fit") -> argparse.ArgumentParser:
@@ -156,6 +163,23 @@ def main(argv=None) -> int:
         print(f"  identifiability: {result.identifiability['note']}")
         print(f"  wrote {args.out}" + (f" and {', '.join(paths)}" if paths else ""))
     return 0
+
+
+def jaxsusp_main(argv=None) -> int:
+    """The ``jaxsusp`` console script: ``jaxsusp run ...`` (simulator) or ``jaxsusp fit ...``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "run":
+        from jaxsusp.cli import run_main
+
+        return run_main(rest)
+    if cmd == "fit":
+        return main(rest)
+    print(f"jaxsusp: unknown command {cmd!r}\n{USAGE}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

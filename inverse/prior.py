@@ -16,7 +16,7 @@ error of mu at a load in newtons inherits it through Lc. This is how "the
 closure gives the shape, the simulations the parameters the closure cannot
 see" becomes one number with one error bar.
 
-Sources: :meth:`inverse.simfit.ClosureCalibration.prior` (a closure calibrated
+Sources: :meth:`inverse.calibration.ClosureCalibration.prior` (a closure calibrated
 against simulation points, its covariance scaled by chi2/dof when the closure
 misses them), :meth:`ClosurePrior.from_errors` (a published value with an
 error), and :func:`read_closure_prior` (the JSON that ``to_json`` writes, e.g.

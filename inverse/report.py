@@ -18,8 +18,9 @@ from matplotlib.figure import Figure
 from jaxsusp.closure import alpha0 as closure_alpha0, mu_eff, phi_m as closure_phi_m
 from jaxsusp.friction import brizmer
 
-from .fit import FitResult, JammingTable
 from .flowcurve import FlowCurves
+from .jamming import JammingTable
+from .result import FitResult
 
 __all__ = ["plot_flow_curves", "plot_friction_law", "plot_jamming", "write_figures"]
 

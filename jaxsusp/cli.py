@@ -1,9 +1,11 @@
-"""Command line: ``jaxsusp run SCENE.toml --out RUN.h5`` and ``jaxsusp fit DATA.csv ...``.
+"""The simulator's command line: ``jaxsusp run SCENE.toml --out RUN.h5``.
 
 ``run`` shears the scene of a TOML file (see examples/) and prints a summary
 table of block-averaged means and errors; ``--resume`` continues a run file
-from its last checkpoint. ``fit`` infers the friction law from flow curves
-(the inverse package; ``jaxsusp fit --help``).
+from its last checkpoint. The ``jaxsusp`` console script itself is
+:func:`inverse.cli.jaxsusp_main`, which dispatches ``run`` here and ``fit`` to
+the inverse package: this module imports nothing from ``inverse`` (the
+simulator does not depend on the package built on it).
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import argparse
 import os
 import sys
 
-__all__ = ["main", "format_summary"]
+__all__ = ["build_run_parser", "format_summary", "run_main"]
 
 
 def format_summary(result) -> str:
@@ -33,55 +35,138 @@ def format_summary(result) -> str:
     return "\n".join(lines)
 
 
-def _run(argv):
-    ap = argparse.ArgumentParser(prog="jaxsusp run", description="Shear a suspension scene and write an HDF5 run file.")
+def build_run_parser(prog: str = "jaxsusp run") -> argparse.ArgumentParser:
+    """Argument parser of ``jaxsusp run``."""
+    ap = argparse.ArgumentParser(prog=prog, description="Shear a suspension scene and write an HDF5 run file.")
     ap.add_argument("scene", help="scene TOML file (see examples/)")
     ap.add_argument("--out", required=True, help="HDF5 run file to write")
     ap.add_argument("--strain", type=float, default=None, help="total strain (default: the scene's)")
     ap.add_argument("--resume", action="store_true", help="continue --out from its last checkpoint")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--float32", action="store_true", help="run in float32 (not recommended: DESIGN.md)")
-    args = ap.parse_args(argv)
+    ap.add_argument("--float32", action="store_true", help="run in float32 (not recommended: docs/numerics.md, Precision)")
+    ap.add_argument("--no-compilation-cache", action="store_true",
+                    help="do not read or write the persistent compilation cache "
+                    "($JAXSUSP_CACHE_DIR or ~/.cache/jaxsusp/jax; also JAXSUSP_COMPILATION_CACHE=0)")
+    return ap
+
+
+def _fail(message: str) -> int:
+    print(f"jaxsusp run: {message}", file=sys.stderr)
+    return 2
+
+
+def _check_args(args):
+    """Check the arguments and the files before any heavy start-up.
+
+    Returns (scene, strain or None, notes) or raises ValueError with the one-line
+    message to print. A strain that is not a whole number of output intervals
+    is rounded up (said in ``notes``)."""
+    import math
+
+    from .scene import Scene
+
+    if not os.path.exists(args.scene):
+        raise ValueError(f"scene file {args.scene} does not exist")
+    if os.path.isdir(args.scene):
+        raise ValueError(f"scene file {args.scene} is a directory")
+    try:
+        scene = Scene.from_toml(args.scene)
+    except OSError as e:
+        raise ValueError(f"cannot read scene file {args.scene}: {e.strerror or e}") from None
+    except ValueError as e:
+        raise ValueError(f"{args.scene}: {e}") from None
+    d_out = float(scene.protocol.output_every)
+    strain = args.strain
+    notes = []
+    if strain is not None:
+        if not (math.isfinite(strain) and strain > 0):
+            raise ValueError(f"--strain {args.strain!r}: must be a positive finite number")
+        if strain < d_out * (1 - 1e-9):
+            raise ValueError(f"--strain {strain:g} is less than one output interval (output_every {d_out:g} "
+                             f"in {args.scene}): nothing would be recorded; give at least {d_out:g}")
+        n = max(int(math.ceil(strain / d_out - 1e-9)), 1)
+        if abs(n * d_out - strain) > 1e-9 * max(1.0, strain):
+            notes.append(f"--strain {strain:g} is not a multiple of output_every {d_out:g}: "
+                         f"running to strain {n * d_out:.10g}")
+            strain = n * d_out
+    out = args.out
+    if not out:
+        raise ValueError("--out: empty path")
+    if os.path.isdir(out):
+        raise ValueError(f"--out {out} is a directory; give a file path such as {os.path.join(out, 'run.h5')}")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise ValueError(f"--out {out}: directory {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: directory {folder} is not writable")
+    exists = os.path.exists(out)
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
+    if args.resume and not exists:
+        raise ValueError(f"--resume: run file {out} does not exist")
+    if exists and not (args.resume or args.overwrite):
+        raise ValueError(f"{out} exists; use --resume to continue it or --overwrite to replace it")
+    if exists and not os.access(out, os.R_OK | os.W_OK):
+        raise ValueError(f"--out {out} is not readable and writable")
+    # Another writer: refused now rather than after the start-up (run() takes the lock for good).
+    from .runfile import RunFileBusyError, RunLock
+
+    try:
+        RunLock(out).release()
+    except RunFileBusyError as e:
+        raise ValueError(str(e)) from None
+    if args.resume:
+        from .runfile import RunFile, scene_differences
+
+        try:
+            with RunFile.open(out, "r") as f:
+                stored = f.scene
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--resume: cannot read run file {out}: {e}") from None
+        if stored.replace(strain=scene.strain) != scene:
+            diffs = "; ".join(scene_differences(stored, scene)) or "they differ"
+            raise ValueError(f"--resume: {out} was written for another scene ({diffs}); the file is unchanged")
+    return scene, strain, notes
+
+
+def run_main(argv=None) -> int:
+    """Run ``jaxsusp run``; returns the exit status (0 ok, 1 the simulation stopped, 2 bad input)."""
+    args = build_run_parser().parse_args(argv)
+    try:
+        scene, strain, notes = _check_args(args)
+    except ValueError as e:
+        return _fail(str(e))
+    for note in notes:
+        print(f"jaxsusp run: {note}", file=sys.stderr)
 
     import jax
 
+    from . import compilation_cache
+
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
-    from .runner import run
-    from .scene import Scene
+    # Before anything compiles (the imports below run eager jax operations).
+    if args.no_compilation_cache:
+        compilation_cache.disable()
+    else:
+        compilation_cache.enable()
+    from .runfile import RunFileBusyError
+    from .runner import SimulationError, run
 
-    try:
-        scene = Scene.from_toml(args.scene)
-    except (ValueError, OSError) as e:
-        print(f"jaxsusp run: {e}", file=sys.stderr)
-        return 2
-    if os.path.exists(args.out) and not (args.resume or args.overwrite):
-        print(f"jaxsusp run: {args.out} exists; use --resume to continue it or --overwrite to replace it", file=sys.stderr)
-        return 2
     print(scene.describe())
-    result = run(scene, strain=args.strain, out=args.out, resume=args.resume, overwrite=args.overwrite, progress=not args.no_progress)
+    try:
+        result = run(scene, strain=strain, out=args.out, resume=args.resume, overwrite=args.overwrite,
+                     progress=not args.no_progress)
+    except (ValueError, TypeError, FileExistsError, FileNotFoundError, RunFileBusyError) as e:
+        return _fail(str(e))
+    except SimulationError as e:
+        print(f"jaxsusp run: stopped: {e}", file=sys.stderr)
+        return 1
     print(format_summary(result))
     print(f"run file: {args.out}")
     return 0
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    usage = "usage: jaxsusp {run,fit} ...   (jaxsusp run --help, jaxsusp fit --help)"
-    if not argv or argv[0] in ("-h", "--help"):
-        print(usage)
-        return 0 if argv else 2
-    cmd, rest = argv[0], argv[1:]
-    if cmd == "run":
-        return _run(rest)
-    if cmd == "fit":
-        from inverse.cli import main as fit_main
-
-        return fit_main(rest)
-    print(f"jaxsusp: unknown command {cmd!r}\n{usage}", file=sys.stderr)
-    return 2
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main())

@@ -32,9 +32,9 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from .friction import FrictionLaw, brizmer_law
+from .least_squares import Damping, laplace_covariance, levenberg_marquardt
 
 __all__ = [
     "FIT_NAMES",
@@ -464,7 +464,7 @@ class ClosureFit:
       covariance: (6, 6) covariance of the fitted parameters, order FIT_NAMES.
       chi2: sum of squared weighted residuals in log eta at the optimum.
       dof: number of data points minus 6.
-      n_iter: L-BFGS iterations used.
+      n_iter: Levenberg-Marquardt iterations used.
       grad_norm: final gradient norm of chi2/2 in the unconstrained coordinates.
       converged: grad_norm below tolerance, and every data point below jamming.
     """
@@ -529,42 +529,32 @@ def _fit_residuals(p, mu, phi, log_eta, sigma_log):
 
 @jax.jit
 def _fit_core(z0, stress_scale, mu, phi, log_eta, sigma_log, scale_by_chi2, max_iter, tol):
-    def loss(z):
-        r = _fit_residuals(_constrain(z, stress_scale), mu, phi, log_eta, sigma_log)
-        return 0.5 * jnp.sum(r**2)
+    def residuals(z):
+        return _fit_residuals(_constrain(z, stress_scale), mu, phi, log_eta, sigma_log)
 
-    opt = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(loss)
-
-    def step(carry):
-        z, state = carry
-        value, grad = value_and_grad(z, state=state)
-        updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss)
-        return optax.apply_updates(z, updates), state
-
-    def keep_going(carry):
-        _, state = carry
-        count = optax.tree.get(state, "count")
-        grad_norm = optax.tree.norm(optax.tree.get(state, "grad"))
-        return (count == 0) | ((count < max_iter) & (grad_norm >= tol))
-
-    z, state = jax.lax.while_loop(keep_going, step, (z0, opt.init(z0)))
-    grad_norm = optax.tree.norm(jax.grad(loss)(z))
+    # Shared Levenberg-Marquardt in z: stops when |J^T r| = |grad chi2/2| < tol, or
+    # stalls (lambda above its maximum), or after max_iter steps. chi2 growth at its
+    # round-off (1e-13) is accepted, so that the last Gauss-Newton steps still count.
+    fit = levenberg_marquardt(lambda z: (residuals(z), jax.jacfwd(residuals)(z)), z0,
+                              max_iter=max_iter, rtol=None, gtol=tol, damping=Damping(clip=False),
+                              chi2_slack=1e-13)
+    z = fit.theta
+    grad_norm = jnp.sqrt(jnp.sum((fit.jacobian.T @ fit.residuals) ** 2))
 
     p = _constrain(z, stress_scale)
     v = _vector(p)
-    def residuals(w):
+    def natural_residuals(w):
         return _fit_residuals(_params_from_vector(w, stress_scale), mu, phi, log_eta, sigma_log)
 
-    r = residuals(v)
-    jac = jax.jacfwd(residuals)(v)  # (n, 6), natural coordinates
+    r = natural_residuals(v)
+    jac = jax.jacfwd(natural_residuals)(v)  # (n, 6), natural coordinates
     chi2 = jnp.sum(r**2)
     dof = r.shape[0] - v.shape[0]
-    cov = jnp.linalg.inv(jac.T @ jac)
+    cov = laplace_covariance(jac.T @ jac)[0]
     cov = jnp.where(scale_by_chi2, cov * chi2 / dof, cov)
     jammed = jnp.any(phi >= _phi_m(mu, p))
     converged = (grad_norm < tol) & ~jammed
-    return p, cov, chi2, optax.tree.get(state, "count"), grad_norm, converged
+    return p, cov, chi2, fit.n_iter, grad_norm, converged
 
 
 def fit_closure(mu, phi, eta, eta_err=None, init: ClosureParams = TABLE3, *, max_iter=500, tol=1e-9) -> ClosureFit:
@@ -572,7 +562,7 @@ def fit_closure(mu, phi, eta, eta_err=None, init: ClosureParams = TABLE3, *, max
 
     Least squares in log eta: chi2 = sum ((log eta_model - log eta) / s)^2 with
     s = eta_err/eta (relative error = error of log eta), or s = 1 if eta_err is
-    None. Minimised by L-BFGS (optax, zoom line search) in unconstrained
+    None. Minimised by Levenberg-Marquardt (:mod:`jaxsusp.least_squares`) in unconstrained
     coordinates, phi_m_inf = sigmoid(z0), phi_m0 = phi_m_inf + (1 - phi_m_inf)
     sigmoid(z1), x_p, alpha_0, alpha_inf, x_a = exp(z2..z5), so that
     0 < phi_m_inf < phi_m0 < 1 and x_p, x_a, alpha_0, alpha_inf > 0 hold at
@@ -588,7 +578,8 @@ def fit_closure(mu, phi, eta, eta_err=None, init: ClosureParams = TABLE3, *, max
         {0, 0.27, 0.5, 1, 2, 5, 10} x phi in {0.3, 0.4, 0.45, 0.47, 0.5}.
       eta_err: absolute standard errors of eta (scalar or (n,)), or None.
       init: starting point (valid: phi_m_inf < phi_m0 < 1, all positive).
-      max_iter, tol: L-BFGS iteration cap and gradient-norm tolerance.
+      max_iter, tol: Levenberg-Marquardt iteration cap and tolerance on the
+        gradient norm |J^T r| of chi2/2 in the unconstrained coordinates.
     """
     mu, phi, eta = (np.asarray(a, float) for a in (mu, phi, eta))
     if not (mu.ndim == phi.ndim == eta.ndim == 1 and mu.shape == phi.shape == eta.shape):

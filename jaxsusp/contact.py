@@ -22,8 +22,8 @@ Every function is pure and elementwise over leading batch axes, and works under
 (the simulator uses a1 = 1, eta0 = 1 and passes ``lc``, ``delta_c``, ``hr``);
 only :func:`critical_load` and :func:`asperity_radius` are meant for SI.
 
-Checks of the paper's own numbers (the formula restated in DESIGN.md is the
-one followed; it needs no correction):
+Checks of the paper's own numbers (the formulas as written in docs/physics.md,
+"Contact law", are the ones followed; they need no correction):
 
 * Table 1 (E = 3e9 Pa, Y0 = 60e6 Pa, nu = 0.4, hr = 100 nm) gives
   ``Lc = 18.87 nN`` ("~20 nN") and ``delta_c/hr = 8.54e-3`` ("~1e-2").

@@ -1,6 +1,6 @@
 """Contact forces on the pair network: the contact law of jaxsusp.contact applied to
 every listed pair, assembled into per-particle forces and torques and the
-contact stress (paper section 2.2, DESIGN.md "Contact law").
+contact stress (paper section 2.2; docs/physics.md, "Contact law").
 
 Conventions, for a pair (i, j) with r = x_j - x_i, n = r/|r|, gap s:
 - asperity overlap delta = hr - s; contact when delta > 0;

@@ -1,6 +1,6 @@
 """Far-field hydrodynamics: FCM coupled to the near-field correction and the contacts.
 
-DESIGN.md "The velocity solve", FCM scene. Unknowns per particle: the
+docs/numerics.md, "Far field: GMRES" (the FCM scene). Unknowns per particle: the
 disturbance velocity V = (U - U_inf(x), Omega - Omega_inf), (N, 6), as in the
 near-field scene (jaxsusp.hydrodynamics); units a1 = 1, eta0 = 1.
 
@@ -47,8 +47,8 @@ problem is V = M_VF F_tot + M_VS S and rigidity E_inf + E(F_tot, S) = 0, i.e.
     V + M_VF R_corr V - M_VS S = M_VF b,
        -M_SF R_corr V + M_SS S = E_inf - M_SF b.               (*)
 
-Eliminating S gives the mobility form (I + M R_corr) V = M b + V_shear of
-DESIGN.md, M the rigid-particle mobility (fcm.mobility, with its inner
+Eliminating S gives the mobility form (I + M R_corr) V = M b + V_shear, M the
+rigid-particle mobility (fcm.mobility, with its inner
 stresslet iteration). Solving (*) for (V, S) together instead costs ONE FFT
 round trip per Krylov iteration (fcm.apply) rather than one inner
 conjugate-gradient solve (~10-30 round trips) per outer iteration; the

@@ -2,7 +2,7 @@
 
 References: Maxey & Patel 2001 (Int. J. Multiphase Flow 27:1603), Lomholt &
 Maxey 2003 (J. Comput. Phys. 184:381), Yeo & Maxey 2010 (J. Comput. Phys.
-229:2401); DESIGN.md "Hydrodynamics". Units: lengths in a1, viscosity eta0
+229:2401); docs/physics.md, "Far field (FCM)". Units: lengths in a1, viscosity eta0
 (default 1), forces in any unit F; velocities come out in F/(eta0 a1).
 
 Each particle n (centre Y, radius a) exerts on the fluid the force density
@@ -126,7 +126,7 @@ def fold_strain_offset(strain_offset):
     """Lees-Edwards offset s (image shift / L, dimensionless) folded to [-1/2, 1/2).
 
     s and s + m (m integer) describe the same sheared lattice; the folded one
-    keeps the oblique grid closest to orthogonal (DESIGN.md, Lees-Edwards)."""
+    keeps the oblique grid closest to orthogonal (docs/numerics.md, "Lees-Edwards box")."""
     return strain_offset - jnp.floor(strain_offset + 0.5)
 
 
@@ -301,7 +301,8 @@ class FCMSolver(NamedTuple):
         it must be the simple shear u = gammadot y e_x that advects the
         Lees-Edwards images). torques may be None. stresslet_guess: warm start
         (e.g. the previous step's stresslets). Velocities include the ambient
-        flow at the centres; U - G Y, Omega - Omega_inf are DESIGN.md's V.
+        flow at the centres; U - G Y, Omega - Omega_inf are the disturbance velocities V
+        of the velocity solve (docs/physics.md, "Force balance").
     windows(positions, radii, strain_offset) -> FCMWindows: the Gaussian
         windows of one configuration (index and weights, N P^3 of each).
     apply_windows(windows, forces, torques, stresslets) -> (U, Omega, E): apply

@@ -103,8 +103,8 @@ def brizmer(fn, lc, mu_inf=0.27, exponent=0.35):
       exponent: elastic-regime exponent p, mu ~ (Lc/Fn)^p for Fn << Lc; 0.35.
 
     Returns:
-      mu, shape broadcast(fn, lc). Reference points (shared/reference/README.md):
-      fn/lc = 1 -> 1.024, fn/lc = 1000 -> 0.2713.
+      mu, shape broadcast(fn, lc). Reference points (eq. 2.11 evaluated; docs/physics.md,
+      "Friction laws"): fn/lc = 1 -> 1.024, fn/lc = 1000 -> 0.2713.
 
     The law diverges as fn -> 0. It is evaluated at max(|fn|/lc, floor) with the
     floor of :func:`load_floor` (1e-12 in float64, so mu <= ~1.58e4; 1e-9 in

@@ -1,6 +1,6 @@
 """Near-field hydrodynamics: Stokes drag plus pairwise lubrication, in resistance form.
 
-Unknowns per particle (DESIGN.md, "The velocity solve"): the disturbance
+Unknowns per particle (docs/physics.md, "Force balance"): the disturbance
 velocity V_i = (U_i - U_inf(x_i), Omega_i - Omega_inf), (N, 6), with
 U_inf = gammadot y e_x, Omega_inf = -gammadot/2 e_z, E_inf = gammadot E_hat,
 E_hat = (e_x e_y + e_y e_x)/2. Hydrodynamic force/torque and stresslet:

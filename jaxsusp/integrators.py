@@ -1,46 +1,98 @@
-"""Adaptive time integration with diffrax (the fixed-step scheme lives in simulate.py).
+"""Time integrators as step functions of :func:`jaxsusp.chunk.advance_to`.
 
-The state (fractional positions u, tangential springs Y, strain) is an ODE in
-time between neighbour-list updates:
+The state (fractional positions u, tangential springs Y, strain) moves as
 
-    du/dt = B(s)^-1 V,   dY/dt = u_t - [sliding and u_t . Y > 0] (u_t . Yhat) Yhat,
-    dgamma/dt = gammadot,
+    du/dt = B(s)^-1 V,   dY/dt = u_t (contact-point slip velocity),   dgamma/dt = gammadot,
 
-V from the velocity solve, u_t the tangential relative velocity of the contact
-points. The second term keeps a sliding spring on the Coulomb cone (eq 2.9)
-instead of cutting it back after each step. Time averages of the observables are
-integrated as extra ODE components, so they are as accurate as the solution.
+V from the velocity solve (jaxsusp.velocity); docs/numerics.md "Time integration".
 
-The integration runs in chunks of strain short enough that the neighbour list
-(skin) stays valid; between chunks the box is folded, the list updated, the
-springs are carried by pair key and cut back to the Coulomb limit. A spring
-that opens and recloses inside one chunk keeps its elongation until the next
-chunk boundary (documented approximation; chunks are ~0.01 strain).
+- :func:`euler_step`: one fixed step, explicit (step bounded by the contact
+  stiffness) or implicit (contact springs linearised over the step, stable at
+  any stiffness, with step rejection); jaxsusp.step_control sizes it.
+- :func:`adaptive_step`: one sub-chunk of diffrax Tsit5 with a PID controller
+  (rtol, atol of the Scene). The spring ODE keeps a sliding spring on the
+  Coulomb cone (eq 2.9), dY/dt = u_t - [sliding and u_t . Y > 0] (u_t . Yhat) Yhat,
+  and time averages are integrated as extra ODE components. Sub-chunks are short
+  enough for the neighbour list's skin; between them the box is folded, the list
+  updated and the springs carried by pair key and cut back to the Coulomb limit
+  (a spring that opens and recloses inside one sub-chunk keeps its elongation
+  until the next boundary; sub-chunks are ~0.01 strain). The reference of the
+  fixed-step scheme's error against run time (benchmarks/).
 
-Tsit5 with a PID step-size controller (rtol, atol of the Scene); step counts and
-rejections are reported. This is the reference for the fixed-step scheme's
-error against run time (benchmarks/).
+Both take ``commit(state, u, offset, strain, time, y, v, rate, s_guess)``, the
+Lees-Edwards fold + neighbour update of jaxsusp.simulate.
 """
 from __future__ import annotations
 
 import dataclasses
 
-import diffrax
 import jax
 import jax.numpy as jnp
 
 from . import contact_forces as _cf
 from . import neighbours as _nb
+from .chunk import StepReport
+from .observables import Accumulator
 
-__all__ = ["make_adaptive_advance"]
+__all__ = ["euler_step", "adaptive_step"]
 
 
-def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, direction, box_length, has_friction, chunk_strain, rtol, atol, max_steps):
-    """Build advance(state, params, strain_end) -> (state, ChunkStats) with diffrax.
+def _finite(state, ev, with_springs: bool = True):
+    ok = jnp.all(jnp.isfinite(state.u)) & jnp.isfinite(ev.obs["eta"])
+    return ok & jnp.all(jnp.isfinite(state.y)) if with_springs else ok
 
-    Arguments are closures and constants of :func:`jaxsusp.simulate.make_simulation`.
+
+def _report(ev, steps, rejected, finite):
+    i = ev.info
+    return StepReport(steps, rejected, i["iterations"], i["residual"], i["converged"], i["min_gap_over_hr"], finite)
+
+
+def euler_step(*, evaluate, geometry, control, commit, box_length: float, implicit: bool, friction: bool):
+    """Build step(state, p, strain_end, acc) -> (state, acc, StepReport): one step of
+    linearised backward Euler (``implicit``) or explicit Euler.
+
+    evaluate, geometry: jaxsusp.velocity.make_evaluate; control: a
+    jaxsusp.step_control.StepControl.
     """
-    from .simulate import ChunkStats  # circular at import time only
+    L = box_length
+
+    def step(state, p, strain_end, acc):
+        remaining = jnp.abs(strain_end - state.strain)
+        geom_all = geometry(state)
+        rejected = jnp.zeros((), jnp.int32)
+        if implicit:
+            g = jnp.maximum(jnp.abs(state.rate), 1e-12)
+            dt = jnp.minimum(control.implicit_step(state, p, geom_all), remaining / g)
+            # Under stress control the rate found may differ from the estimate:
+            # the last step of a chunk may then overshoot strain_end slightly.
+            ev, dt, rejected = control.solve_implicit(evaluate, state, p, dt, geom_all)
+        else:
+            ev = evaluate(state, p, listed=geom_all)
+            dt = control.explicit_step(ev, p, geom_all)
+            g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
+            dt = jnp.minimum(dt, remaining / g)
+        if friction:
+            u_t = _cf.contact_velocity(ev.geom, ev.v, ev.gammadot)
+            y_new = _nb.to_slots(ev.slots, jnp.where(ev.contacts.closed[:, None], ev.contacts.y + u_t * dt, 0.0),
+                                 state.y.shape[0])
+        else:
+            y_new = state.y
+        binv = jnp.linalg.inv(_nb.box_matrix(L, state.offset))
+        u = state.u + dt * ev.v[:, :3] @ binv.T
+        dgamma = ev.gammadot * dt
+        new = commit(state, u, state.offset + dgamma, state.strain + dgamma, state.time + dt, y_new, ev.v,
+                     ev.gammadot, ev.s_guess)
+        acc = acc.add(ev, jnp.abs(ev.gammadot) * dt)
+        return new, acc, _report(ev, jnp.ones((), jnp.int32), rejected, _finite(new, ev))
+
+    return step
+
+
+def adaptive_step(*, evaluate, commit, box_length: float, friction: bool, chunk_strain: float, rtol: float,
+                  atol: float, max_steps: int):
+    """Build step(state, p, strain_end, acc) -> (state, acc, StepReport): one sub-chunk of
+    at most ``chunk_strain`` with diffrax Tsit5 (module docstring)."""
+    import diffrax  # only here: its import costs ~1.4 s of start-up that other integrators skip
 
     L = box_length
     solver = diffrax.Tsit5()
@@ -54,7 +106,7 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
         ev = evaluate(st, p)
         binv = jnp.linalg.inv(_nb.box_matrix(L, offset))
         du = ev.v[:, :3] @ binv.T
-        if has_friction:
+        if friction:
             cf = ev.contacts
             u_t = _cf.contact_velocity(ev.geom, ev.v, ev.gammadot)
             sq = jnp.sum(cf.y**2, -1)
@@ -66,75 +118,34 @@ def make_adaptive_advance(*, evaluate, commit, accumulate, averages, zero_acc, d
             dy = _nb.to_slots(ev.slots, jnp.where(cf.closed[:, None], dy, 0.0), z["y"].shape[0])
         else:
             dy = jnp.zeros_like(z["y"])
-        dacc = accumulate(zero_acc(), ev, jnp.abs(ev.gammadot))
+        dacc = Accumulator.zero().add(ev, jnp.abs(ev.gammadot))
         return {"u": du, "y": dy, "strain": ev.gammadot, "acc": dacc}
 
     term = diffrax.ODETerm(vector_field)
 
-    def chunk(state, p, strain_stop):
+    def step(state, p, strain_end, acc):
         ev0 = evaluate(state, p)
         g0 = jnp.maximum(jnp.abs(ev0.gammadot), 1e-12)
-        dgam = jnp.minimum(chunk_strain, direction(p) * (strain_stop - state.strain))
+        dgam = jnp.minimum(chunk_strain, jnp.abs(strain_end - state.strain))
         t0, t1 = state.time, state.time + dgam / g0
-        z0 = {"u": state.u, "y": state.y, "strain": state.strain, "acc": zero_acc()}
-        sol = diffrax.diffeqsolve(
-            term,
-            solver,
-            t0,
-            t1,
-            dt0=None,
-            y0=z0,
-            args=(state, p),
-            stepsize_controller=controller,
-            saveat=diffrax.SaveAt(t1=True),
-            max_steps=per_chunk_steps,
-            throw=False,
-        )
+        z0 = {"u": state.u, "y": state.y, "strain": state.strain, "acc": Accumulator.zero()}
+        sol = diffrax.diffeqsolve(term, solver, t0, t1, dt0=None, y0=z0, args=(state, p),
+                                  stepsize_controller=controller, saveat=diffrax.SaveAt(t1=True),
+                                  max_steps=per_chunk_steps, throw=False)
         z = jax.tree_util.tree_map(lambda a: a[-1], sol.ys)
-        new = commit(state, z["u"], state.offset + (z["strain"] - state.strain), z["strain"], t1, z["y"], ev0.v, ev0.gammadot,
-                     ev0.s_guess)
+        new = commit(state, z["u"], state.offset + (z["strain"] - state.strain), z["strain"], t1, z["y"], ev0.v,
+                     ev0.gammadot, ev0.s_guess)
         # Cut the springs back to the Coulomb limit of the new configuration.
         ev1 = evaluate(new, p)
-        if has_friction:
+        if friction:
             y_cut = jnp.where(ev1.contacts.closed[:, None], ev1.contacts.y, 0.0)
             new = dataclasses.replace(new, y=_nb.to_slots(ev1.slots, y_cut, new.y.shape[0]))
+        acc = jax.tree_util.tree_map(jnp.add, acc, z["acc"])
+        acc = dataclasses.replace(acc, overflow=acc.overflow + ev1.info["range_overflow"].astype(acc.overflow.dtype))
         ok = sol.result == diffrax.RESULTS.successful
+        finite = ok & _finite(new, ev1, with_springs=False)
         steps = sol.stats["num_accepted_steps"].astype(jnp.int32)
         rejected = sol.stats["num_rejected_steps"].astype(jnp.int32)
-        return new, z["acc"], steps, rejected, ok, ev1
+        return new, acc, _report(ev1, steps, rejected, finite)
 
-    def advance(state, p, strain_end):
-        sgn = direction(p)
-
-        def cond(c):
-            st, k, *_ = c
-            return (sgn * (strain_end - st.strain) > 1e-12) & (k < 100_000)
-
-        def body(c):
-            st, k, acc, steps, rej, it, res, conv, gmin, fin = c
-            st2, dacc, ns, nr, ok, ev = chunk(st, p, strain_end)
-            acc = jax.tree_util.tree_map(jnp.add, acc, dacc)
-            acc["_overflow"] = acc["_overflow"] + ev.info["range_overflow"].astype(acc["_overflow"].dtype)
-            fin = fin & ok & jnp.all(jnp.isfinite(st2.u)) & jnp.isfinite(ev.obs["eta"])
-            return (
-                st2,
-                k + 1,
-                acc,
-                steps + ns,
-                rej + nr,
-                jnp.maximum(it, ev.info["iterations"]),
-                jnp.maximum(res, ev.info["residual"]),
-                conv & ev.info["converged"],
-                jnp.minimum(gmin, ev.info["min_gap_over_hr"]),
-                fin,
-            )
-
-        zi = jnp.zeros((), jnp.int32)
-        init = (state, zi, zero_acc(), zi, zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
-        st, k, acc, steps, rej, it, res, conv, gmin, fin = jax.lax.while_loop(cond, body, init)
-        overflow = (st.nbrs.did_buffer_overflow != 0) | (acc["_overflow"] > 0)
-        # Stage evaluations are integrated, not counted: 1 if any solve went direct.
-        direct = (acc["_direct"] > 0).astype(jnp.int32)
-        return st, ChunkStats(averages(acc), steps, rej, it, res, conv, gmin, overflow, fin, direct)
-
-    return advance
+    return step

@@ -170,7 +170,7 @@ def near_field_coefficients(lam):
     5.6, 7.10, the X^C contact expansion of section 6) and Jeffrey 1992 (eqs
     19b, 27b, 35b, 48b, 64b, 79b), in this module's normalisation (as corrected
     and rescaled by Townsend 2018, eqs 10-46). E.g. g1 = 2 lam^2/(1 + lam)^3 and
-    g2 = lam (1 + 7 lam + lam^2)/(5 (1 + lam)^3) for X11A (DESIGN.md).
+    g2 = lam (1 + 7 lam + lam^2)/(5 (1 + lam)^3) for X11A (docs/physics.md, "Lubrication").
 
     Args:
       lam: size ratio a2/a1 (> 0), a Python float, NumPy or JAX array

@@ -14,9 +14,9 @@ only: du/dt = B^-1 V. The affine shear flow is carried by the box.
 
 Folding (s -> s - k, u_x -> u_x + k u_y mod 1, k = round(s)) maps the lattice
 onto itself; Cartesian positions are unchanged. Without it jax-md loses pairs
-beyond s ~ 2 (DESIGN.md).
+beyond s ~ 2 (docs/numerics.md "Lees-Edwards box").
 
-Traps handled here (DESIGN.md, jax-md 0.2.29):
+Traps handled here (jax-md 0.2.29; docs/numerics.md "Neighbour lists"):
 - the list is allocated with the most tilted box (s = 1/2), so that cells are
   large enough for every tilt; a list allocated at s = 0 silently loses pairs at
   s >= 0.5 (sets ``cell_size_too_small``, not ``did_buffer_overflow``);
@@ -57,6 +57,14 @@ __all__ = [
     "remap_pair_data",
     "pairs_in_range",
     "to_slots",
+    "NeighbourOverflowError",
+    "capacity",
+    "normalise",
+    "pad_capacity",
+    "grow",
+    "to_arrays",
+    "from_arrays",
+    "advance_until",
 ]
 
 
@@ -304,3 +312,117 @@ def to_slots(slots, data, p_cap: int):
     """Scatter packed per-pair data (K, ...) back onto the P list slots (zeros elsewhere)."""
     out = jnp.zeros((p_cap,) + data.shape[1:], data.dtype)
     return out.at[slots].set(data, mode="drop")
+
+
+# --------------------------------------------------------------------------- capacity
+# Everything that edits jax-md's NeighborList fields lives below: callers use
+# these functions and never touch ``idx``, ``max_occupancy``, ``cell_size`` or
+# ``error`` themselves.
+
+
+class NeighbourOverflowError(RuntimeError):
+    """The neighbour buffer kept overflowing after the allowed reallocations."""
+
+
+def capacity(nbrs) -> int:
+    """Pair-buffer width M of a Dense (N, M) list (static: part of the array shapes)."""
+    return int(nbrs.idx.shape[1])
+
+
+def normalise(nbrs):
+    """The same list with ``cell_size`` as a Python float.
+
+    jax-md keeps ``cell_size`` (possibly a jax Array) as static pytree metadata;
+    two such lists cannot be compared inside a trace (the comparison is staged),
+    so states of equal shapes would not share a compilation. A float compares by
+    value everywhere."""
+    if nbrs.cell_size is not None and not isinstance(nbrs.cell_size, float):
+        nbrs = dataclasses.replace(nbrs, cell_size=float(np.asarray(nbrs.cell_size)))
+    return nbrs
+
+
+def pad_capacity(nbrs, pair_data, new_capacity: int, n_particles: int):
+    """Widen the buffer to ``new_capacity`` columns (padding index N) and pad the per-pair
+    data (P, ...) aligned with :func:`pairs` with zeros.
+
+    The listed pairs keep their order (padding entries are never pairs), so
+    per-pair data stay aligned. States of one scene padded to a common width
+    share array shapes, hence one compilation.
+    Returns (nbrs, pair_data)."""
+    c0 = capacity(nbrs)
+    if c0 == new_capacity:
+        return nbrs, pair_data
+    if c0 > new_capacity:
+        raise ValueError(f"cannot shrink a neighbour buffer from {c0} to {new_capacity}")
+    pad = jnp.full(nbrs.idx.shape[:-1] + (new_capacity - c0,), n_particles, nbrs.idx.dtype)
+    nbrs = dataclasses.replace(nbrs, idx=jnp.concatenate([nbrs.idx, pad], axis=-1), max_occupancy=new_capacity)
+    rows = int(pairs(nbrs).shape[1])
+    extra = jnp.zeros((rows - pair_data.shape[0],) + pair_data.shape[1:], pair_data.dtype)
+    return nbrs, jnp.concatenate([pair_data, extra])
+
+
+def grow(fns: NeighbourFns, nbrs, u, offset, pair_data, n_particles: int, growth: float = 1.5):
+    """A new buffer (outside jit) at least ``growth`` times the old one, never narrower,
+    with the per-pair data carried by pair key.
+
+    An overflow in the middle of a chunk needs more room than the pairs at the
+    chunk's start, so reallocating at the same size would overflow again
+    (``growth = 1`` re-allocates at the current positions without growing:
+    a list of the same width or wider).
+    Returns (nbrs, pair_data)."""
+    old_cap = capacity(nbrs)
+    new = fns.allocate(u, offset, extra_capacity=0)
+    short = int(np.ceil(growth * old_cap)) - capacity(new)
+    if short > 0:
+        new = fns.allocate(u, offset, extra_capacity=short)
+    new = normalise(new)
+    data = remap_pair_data(pairs(nbrs), pairs(new), pair_data, n_particles)
+    if capacity(new) < old_cap:
+        new, data = pad_capacity(new, data, old_cap, n_particles)
+    return new, data
+
+
+def to_arrays(nbrs) -> tuple[dict, dict]:
+    """(arrays, attrs) that restore the exact list with :func:`from_arrays` (checkpoints)."""
+    arrays = dict(nbr_idx=np.asarray(nbrs.idx), nbr_reference=np.asarray(nbrs.reference_position))
+    attrs = dict(
+        nbr_max_occupancy=int(nbrs.max_occupancy),
+        nbr_cell_capacity=-1 if nbrs.cell_list_capacity is None else int(nbrs.cell_list_capacity),
+    )
+    return arrays, attrs
+
+
+def from_arrays(template, arrays, attrs):
+    """The list saved by :func:`to_arrays`, on the static structure of ``template``
+    (a freshly allocated list of the same box); error bits cleared."""
+    cap = int(attrs["nbr_cell_capacity"])
+    return dataclasses.replace(
+        template,
+        idx=jnp.asarray(arrays["nbr_idx"]),
+        reference_position=jnp.asarray(arrays["nbr_reference"]),
+        max_occupancy=int(attrs["nbr_max_occupancy"]),
+        cell_list_capacity=None if cap < 0 else cap,
+        error=dataclasses.replace(template.error, code=jnp.zeros_like(template.error.code)),
+    )
+
+
+def advance_until(simulation, state, params, strain_end, *, max_reallocations: int = 8, what: str = "advance"):
+    """``simulation.advance`` to ``strain_end`` with neighbour overflow handled (outside jit).
+
+    On overflow (``stats.overflow``, a traced flag) the START state is
+    reallocated (``simulation.reallocate``: a wider buffer, the next call
+    compiles again) and the advance redone from it, so nothing is lost.
+    Finiteness is the caller's to check (``stats.finite``).
+
+    Returns (start, end, stats): ``start`` is ``state`` or its reallocation
+    (reuse it for further calls that must begin from the same configuration).
+    Raises NeighbourOverflowError after ``max_reallocations`` reallocations.
+    """
+    for _ in range(max_reallocations + 1):
+        end, stats = simulation.advance(state, params, strain_end)
+        if not bool(stats.overflow):
+            return state, end, stats
+        state = simulation.reallocate(state)
+    raise NeighbourOverflowError(
+        f"{what}: neighbour buffer still overflows after {max_reallocations} reallocations "
+        f"(advance to strain {float(strain_end):.6g})")

@@ -36,10 +36,21 @@ resumed run writes exactly what an uninterrupted one would have.
 Time-series rows are floats (ints and bools are stored as float64); the
 observables are whatever the caller defines, fixed at creation or by the
 first row.
+
+One writer at a time: :class:`RunLock` is an exclusive ``fcntl.flock`` on the
+sidecar file ``RUN.h5.lock`` (next to ``RUN.h5``; left in place, it holds no
+data). :func:`jaxsusp.runner.run` takes it before it opens anything for
+writing and holds it for the whole run; a second writer (new run, overwrite or
+resume) is refused with :class:`RunFileBusyError`. The kernel drops the lock
+when its process dies (also on SIGKILL), so a killed run never leaves a stale
+lock. Readers (:meth:`RunFile.open` with "r") do not take it.
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime
+import errno
+import fcntl
 import math
 import os
 from importlib import metadata
@@ -56,7 +67,11 @@ __all__ = [
     "Checkpoint",
     "Resume",
     "RunFile",
+    "RunFileBusyError",
+    "RunLock",
     "create_run",
+    "lock_path",
+    "scene_differences",
     "open_for_resume",
 ]
 
@@ -94,6 +109,92 @@ class Resume(NamedTuple):
     scene: Scene
     checkpoint: Checkpoint | None
     n_rows: int
+
+
+class RunFileBusyError(RuntimeError):
+    """Another process holds the write lock of a run file (it is writing it)."""
+
+
+def lock_path(path) -> str:
+    """The sidecar lock file of run file ``path``: ``path + ".lock"``."""
+    return os.fspath(path) + ".lock"
+
+
+class RunLock:
+    """Exclusive write lock of one run file (``fcntl.flock`` on ``RUN.h5.lock``).
+
+    Non-blocking: if another process holds it, :class:`RunFileBusyError` is
+    raised at once, naming the file and the holder's pid (written into the lock
+    file by the holder). Release with :meth:`release` or use as a context
+    manager. flock locks belong to an open file description, so a second
+    RunLock of the same file in the same process is refused as well.
+    """
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        self.lock_file = lock_path(self.path)
+        try:
+            fd = os.open(self.lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise OSError(err.errno, f"cannot create the lock file {self.lock_file} of run file "
+                          f"{self.path}: {err.strerror}") from err
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = ""
+            try:
+                text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+                holder = f" (pid {text})" if text.isdigit() else ""
+            except OSError:
+                pass
+            os.close(fd)
+            if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise RunFileBusyError(f"run file {self.path} is being written by another process{holder} "
+                                       f"(lock {self.lock_file} is held); wait for it to finish, or write "
+                                       "to another --out") from None
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode("ascii"), 0)
+        self._fd = fd
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self):
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            try:
+                os.ftruncate(fd, 0)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            finally:
+                os.close(fd)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+    def __del__(self):
+        try:
+            self.release()
+        except Exception:
+            pass
+
+
+def scene_differences(stored: Scene, given: Scene, *, ignore=("strain",)) -> list[str]:
+    """Human-readable differences ``"name: A in the file, B given"`` between two scenes
+    (their input fields, ``ignore`` left out); empty if they are equal."""
+    out = []
+    for field in dataclasses.fields(Scene):
+        name = field.name
+        if name in ignore or not field.init:
+            continue
+        a, b = getattr(stored, name, None), getattr(given, name, None)
+        if a != b:
+            out.append(f"{name}: {a!r} in the file, {b!r} given")
+    return out
 
 
 def _package_version() -> str:

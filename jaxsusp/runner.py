@@ -8,45 +8,38 @@ lost), and finishes with block-averaged means and errors.
 
 Resume: a run file holds the full state at its last checkpoint (positions,
 springs, box offset, neighbour list and the CG warm start), so a resumed run
-takes exactly the steps an uninterrupted one takes (tests/test_run.py).
+takes exactly the steps an uninterrupted one takes (tests/test_runner.py).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
+import os
 import time
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import compilation_cache as _compilation_cache
 from . import neighbours as _nb
 from . import packing as _packing
 from . import runfile as _runfile
 from . import simulate as _sim
 from . import stats as _stats
+from .scene import Scene
+from .state import OBSERVABLES, PER_CONTACT, SimState
 
-__all__ = ["RunResult", "run", "SUMMARY_KEYS", "state_to_arrays", "state_from_arrays"]
+__all__ = ["RunResult", "run", "SUMMARY_KEYS", "state_to_arrays", "state_from_arrays", "SimulationError",
+           "NonPhysicalStateError", "StepCollapseError"]
 
 #: Observables summarised with block-averaged errors at the end of a run.
-SUMMARY_KEYS = (
-    "eta",
-    "eta_hydro",
-    "eta_contact",
-    "eta_contact_normal",
-    "eta_contact_tangential",
-    "N1",
-    "N2",
-    "mu_mean",
-    "frac_plastic",
-    "contact_number",
-    "reduced_shear_rate",
-    "reduced_stress",
-)
+SUMMARY_KEYS = tuple(k for k in OBSERVABLES if k not in {
+    "N1_hydro", "N2_hydro", "N1_contact", "N2_contact", "sliding_fraction", "gammadot"})
 
 _DIAGNOSTICS = ("steps", "rejected", "direct_solves", "cg_iterations_max", "cg_residual_max", "min_gap_over_hr", "converged", "wall_s")
-COLUMNS = ("strain", "time") + _sim.OBSERVABLES + _DIAGNOSTICS
+COLUMNS = ("strain", "time") + OBSERVABLES + _DIAGNOSTICS
 
 
 class RunResult(NamedTuple):
@@ -71,7 +64,6 @@ class RunResult(NamedTuple):
 
 def state_to_arrays(state) -> tuple[dict, dict]:
     """Flatten a SimState into (arrays, attrs) for a checkpoint."""
-    nb = state.nbrs
     arrays = dict(
         u=np.asarray(state.u),
         offset=np.asarray(state.offset),
@@ -82,35 +74,22 @@ def state_to_arrays(state) -> tuple[dict, dict]:
         strain_at_build=np.asarray(state.strain_at_build),
         rate=np.asarray(state.rate),
         s_guess=np.asarray(state.s_guess),
-        nbr_idx=np.asarray(nb.idx),
-        nbr_reference=np.asarray(nb.reference_position),
     )
-    attrs = dict(
-        nbr_max_occupancy=int(nb.max_occupancy),
-        nbr_cell_capacity=-1 if nb.cell_list_capacity is None else int(nb.cell_list_capacity),
-    )
+    nbr_arrays, attrs = _nb.to_arrays(state.nbrs)
+    arrays.update(nbr_arrays)
     return arrays, attrs
 
 
 def state_from_arrays(sim, arrays, attrs):
     """Rebuild the exact SimState of a checkpoint (same neighbour capacity and order)."""
     st = sim.init(arrays["u"])
-    cap = int(attrs["nbr_cell_capacity"])
-    nbrs = dataclasses.replace(
-        st.nbrs,
-        idx=jnp.asarray(arrays["nbr_idx"]),
-        reference_position=jnp.asarray(arrays["nbr_reference"]),
-        max_occupancy=int(attrs["nbr_max_occupancy"]),
-        cell_list_capacity=None if cap < 0 else cap,
-        error=dataclasses.replace(st.nbrs.error, code=jnp.zeros_like(st.nbrs.error.code)),
-    )
-    return _sim.SimState(
+    return SimState(
         u=jnp.asarray(arrays["u"]),
         offset=jnp.asarray(arrays["offset"]),
         strain=jnp.asarray(arrays["strain"]),
         time=jnp.asarray(arrays["time"]),
         y=jnp.asarray(arrays["y"]),
-        nbrs=nbrs,
+        nbrs=_nb.from_arrays(st.nbrs, arrays, attrs),
         strain_at_build=jnp.asarray(arrays["strain_at_build"]),
         v_guess=jnp.asarray(arrays["v_guess"]),
         rate=jnp.asarray(arrays["rate"]),
@@ -119,15 +98,117 @@ def state_from_arrays(sim, arrays, attrs):
     )
 
 
+def _nan_average(n: int) -> "_stats.BlockAverage":
+    """What the summary holds for an observable without two usable rows."""
+    nan = float("nan")
+    return _stats.BlockAverage(nan, nan, nan, 0.0, 1, 0, False, n, np.zeros(0), np.zeros(0), np.zeros(0))
+
+
 def _summarise(ts, steady_from):
+    """Block averages over the rows after ``steady_from`` (all rows if fewer than 2).
+
+    Per-contact observables (:data:`jaxsusp.state.PER_CONTACT`) are NaN in rows
+    whose interval had no contact: those rows are left out of their average
+    (not counted as zeros). With a single usable row the mean is that row and
+    the error NaN; with none, mean and error are NaN."""
     keep = ts["strain"] > steady_from
     if keep.sum() < 2:
         keep = np.ones_like(ts["strain"], bool)
-    return {k: _stats.block_average(ts[k][keep]) for k in SUMMARY_KEYS if k in ts}
+    out = {}
+    for k in SUMMARY_KEYS:
+        if k not in ts:
+            continue
+        x = ts[k][keep]
+        if k in PER_CONTACT:
+            x = x[np.isfinite(x)]
+        if x.shape[0] >= 2:
+            out[k] = _stats.block_average(x)
+        elif x.shape[0] == 1:
+            out[k] = _nan_average(1)._replace(mean=float(x[0]), n_eff=1.0)
+        else:
+            out[k] = _nan_average(0)
+    return out
 
 
 class SimulationError(RuntimeError):
     """The integration produced non-finite values or lost force balance."""
+
+
+class NonPhysicalStateError(SimulationError):
+    """The run reached a non-physical state (overlap far past the asperity wall,
+    negative or absurd viscosity)."""
+
+
+class StepCollapseError(SimulationError):
+    """The automatic step collapsed (a jammed configuration): a chunk did not reach its strain."""
+
+
+#: A pair gap below this (in hr) is an overlap far past the asperity wall. The wall is
+#: at gap 0.2 hr (delta = 0.8 hr, jaxsusp.contact.WALL_LIMIT); legitimate runs stay
+#: above ~0.14 hr (benchmarks/results/stability.md: >= 0.2 hr in every passing case).
+#: -0.8 hr means the surfaces themselves overlap by 0.8 hr, 1 hr past the wall.
+MIN_GAP_OVER_HR = -0.8
+#: A chunk-averaged relative viscosity above this is absurd (numerical blow-up). The
+#: densest passing scene of the stability suite (phi 0.56, N 100) reads 357; the case
+#: that collapsed there (phi 0.56, N 40) reached 1.4e8 when it jammed.
+MAX_ETA = 1e8
+#: Smallest mean strain per step of a chunk under the automatic step before the run is
+#: declared collapsed: at output_every 0.01 a chunk may take 5000 steps. The passing
+#: stability cases take at most ~35 steps per 0.01 (Gamma 1e-3, stress 0.01: 3400
+#: steps per unit strain), 150x below this; a fixed dt (Scene.dt) is never capped.
+MIN_MEAN_STRAIN_STEP = 2e-6
+
+
+def _chunk_step_cap(scene, output_every: float):
+    """max_steps per chunk of the runner's own Simulation, or None (the default)."""
+    st = scene.structure
+    if st.integrator == "adaptive" or st.dt is not None:
+        return None
+    return max(1000, int(math.ceil(output_every / MIN_MEAN_STRAIN_STEP)))
+
+
+def _what_to_change(scene) -> str:
+    if scene.structure.control == "stress":
+        return "lower phi, a lower imposed stress, or a smaller fixed dt"
+    return "lower phi, stress control (the rate of a jammed packing drops instead), or a smaller fixed dt"
+
+
+def _check_chunk(scene, sim, state, new, cs, row, target, out):
+    """Raise a SimulationError for a non-physical or collapsed chunk (nothing of it is written)."""
+    start, reached = float(state.strain), float(new.strain)
+    where = (f"the rows and the last checkpoint written so far stay readable in {out}" if out
+             else "no run file was written")
+    span = f"between strain {start:.6g} and {target:.6g}"
+    if sim.structure.contact and row["min_gap_over_hr"] < MIN_GAP_OVER_HR:
+        raise NonPhysicalStateError(
+            f"non-physical overlap {span}: min gap {row['min_gap_over_hr']:.3g} hr, far past the asperity wall "
+            f"(gap 0.2 hr; limit {MIN_GAP_OVER_HR} hr): the step is too long for the contact stiffness; "
+            f"use a smaller fixed dt, the implicit integrator or the automatic step (dt unset); {where}")
+    eta = row["eta"]
+    if eta < 0 or eta > MAX_ETA:
+        what = "negative" if eta < 0 else f"absurd (> {MAX_ETA:g})"
+        raise NonPhysicalStateError(
+            f"{what} viscosity eta = {eta:.4g} {span} (min gap {row['min_gap_over_hr']:.3g} hr): the integration "
+            f"blew up or the packing jammed; {_what_to_change(scene)}; {where}")
+    covered = abs(reached - start)
+    if abs(target - reached) > 1e-9 * max(1.0, abs(target)):
+        raise StepCollapseError(
+            f"jammed / step collapse {span}: {int(cs.steps)} steps covered only {covered:.3g} of the chunk's "
+            f"{abs(target - start):.3g} strain (mean step {covered / max(int(cs.steps), 1):.3g} strain; "
+            f"eta {eta:.4g}, contact number {row['contact_number']:.3g}, min gap {row['min_gap_over_hr']:.3g} hr); "
+            f"{_what_to_change(scene)}; {where}")
+    st = sim.structure
+    if st.integrator != "adaptive" and st.dt is None and int(cs.steps) > 0 and covered > 0 and (
+            covered / int(cs.steps) < MIN_MEAN_STRAIN_STEP and int(cs.steps) > 1000):
+        raise StepCollapseError(
+            f"jammed / step collapse {span}: {int(cs.steps)} steps for {covered:.3g} strain (mean step "
+            f"{covered / int(cs.steps):.3g} < {MIN_MEAN_STRAIN_STEP:g} strain; eta {eta:.4g}, contact number "
+            f"{row['contact_number']:.3g}); {_what_to_change(scene)}; {where}")
+
+
+def _n_chunks(total: float, d_out: float) -> int:
+    """Chunks of ``d_out`` to reach ``total``: a partial last chunk is rounded up."""
+    return max(int(math.ceil(total / d_out - 1e-9)), 1)
 
 
 def run(
@@ -146,12 +227,17 @@ def run(
     """Shear a suspension and measure its rheology.
 
     Args:
-      scene: jaxsusp.Scene.
-      strain: total strain (default scene.strain). With ``resume`` it is the
-        total including what the file already holds.
+      scene: jaxsusp.Scene (a path or dict is refused: ``Scene.from_toml(path)``).
+      strain: total strain (default scene.strain), at least one ``output_every``;
+        one that is not a whole number of ``output_every`` is rounded up (with a
+        warning). With ``resume`` it is the total including what the file holds.
       out: path of an HDF5 run file (None: nothing written, no checkpoints).
       resume: continue the run in ``out`` from its last checkpoint.
-      overwrite: replace an existing ``out``.
+      overwrite: replace an existing ``out``: the new run writes a temporary file
+        next to it (``.NAME.tmp-PID``) and renames it over ``out`` once its first
+        checkpoint after strain 0 is written (at the latest at the end of the
+        run); if it fails before that, ``out`` is untouched and the temporary
+        file removed.
       progress: show a progress bar (tqdm).
       positions: (N, 3) Cartesian start configuration (a1); default a random
         packing from scene.seed (jaxsusp.packing.random_packing). Validated.
@@ -161,78 +247,139 @@ def run(
       simulation: a prebuilt Simulation of this scene (reuses its compilation).
     Returns:
       RunResult.
+    Raises:
+      TypeError: scene is not a Scene. ValueError: bad strain, or a resume with
+      another scene (naming the differing fields). FileExistsError, FileNotFoundError.
+      jaxsusp.runfile.RunFileBusyError: another process writes ``out``.
+      SimulationError (NonPhysicalStateError, StepCollapseError): the run stopped
+      on a non-physical state; what was written before stays readable.
+
+    A new run file holds a checkpoint at strain 0 (with the strain-0 snapshot),
+    so a run killed before its first regular checkpoint resumes from the start
+    with its snapshots numbered as in an uninterrupted run.
     """
-    sim = simulation or _sim.make_simulation(scene)
-    p = params if params is not None else sim.params
-    total = float(scene.strain if strain is None else strain)
+    if not isinstance(scene, Scene):
+        hint = " (to run a scene file: jaxsusp.run(jaxsusp.Scene.from_toml(path)))" if isinstance(
+            scene, (str, os.PathLike)) else ""
+        raise TypeError(f"run: scene must be a jaxsusp.Scene, got {type(scene).__name__}{hint}")
+    protocol = scene.protocol
+    total = float(protocol.strain if strain is None else strain)
     if not (total > 0 and math.isfinite(total)):
         raise ValueError(f"strain must be a positive finite number, got {strain!r}")
-    d_out = float(scene.output_every)
-    n_chunks = max(int(round(total / d_out)), 1)
-    ck_every = max(int(round(scene.checkpoint_every / d_out)), 1)
-    snap_every = max(int(round(scene.snapshot_every / d_out)), 1)
+    d_out = float(protocol.output_every)
+    if total < d_out * (1 - 1e-9):
+        raise ValueError(f"strain {total:g} is less than one output interval (output_every {d_out:g}): "
+                         f"nothing would be recorded; ask for at least {d_out:g}")
+    n_chunks = _n_chunks(total, d_out)
+    if abs(n_chunks * d_out - total) > 1e-9 * max(1.0, total):
+        warnings.warn(f"strain {total:g} is not a multiple of output_every {d_out:g}: running to "
+                      f"{n_chunks * d_out:.10g}", stacklevel=2)
+    ck_every = max(int(round(protocol.checkpoint_every / d_out)), 1)
+    snap_every = max(int(round(protocol.snapshot_every / d_out)), 1)
+    if (resume or overwrite) and out is None:
+        raise ValueError("resume=True and overwrite=True need the run file path `out`")
 
-    rf = None
-    rows: dict[str, list] = {c: [] for c in COLUMNS}
-    k0 = 0
-    if resume:
-        if out is None:
-            raise ValueError("resume=True needs the run file path `out`")
-        res = _runfile.open_for_resume(out)
-        rf = res.run
-        if res.scene.replace(strain=scene.strain) != scene:
-            rf.close()
-            raise ValueError(f"{out} was written for another scene; load it with RunFile.open(...).scene")
-        old = rf.read_timeseries() if rf.n_rows else {}
-        for c in COLUMNS:
-            rows[c] = list(old.get(c, []))
-        if res.checkpoint is None:
-            state = None
+    # Every file check before the heavy start-up, the write lock before anything is opened for writing.
+    lock = None
+    tmp_path = None
+    if out is not None:
+        out = os.fspath(out)
+        if resume:
+            if not os.path.exists(out):
+                raise FileNotFoundError(f"run file {out} does not exist: nothing to resume")
+        elif os.path.exists(out) and not overwrite:
+            raise FileExistsError(f"run file {out} already exists; pass overwrite=True to replace it, "
+                                  "or resume=True to continue it")
+        lock = _runfile.RunLock(out)
+    try:
+        if resume:
+            with _runfile.RunFile.open(out, "r") as ro:
+                stored = ro.scene
+            if stored.replace(strain=scene.strain) != scene:
+                diffs = "; ".join(_runfile.scene_differences(stored, scene)) or "they differ"
+                raise ValueError(f"{out} was written for another scene ({diffs}); nothing in the file "
+                                 "was changed. Resume with the file's scene (RunFile.open(...).scene) or "
+                                 "write a new run")
+        # A second run of the same scene reads its compiled program back (off: JAXSUSP_COMPILATION_CACHE=0).
+        _compilation_cache.enable()
+        if simulation is not None:
+            sim = simulation
         else:
-            state = state_from_arrays(sim, res.checkpoint.arrays, res.checkpoint.attrs)
-            k0 = int(res.checkpoint.attrs["chunk"])
-    else:
+            cap = _chunk_step_cap(scene, d_out)
+            sim = _sim.make_simulation(scene) if cap is None else _sim.make_simulation(scene, max_steps=cap)
+        p = params if params is not None else sim.params
+
+        rf = None
+        rows: dict[str, list] = {c: [] for c in COLUMNS}
+        k0 = 0
         state = None
-        if out is not None:
-            rf = _runfile.create_run(out, scene, overwrite=overwrite, columns=COLUMNS)
-    if state is None:
-        if positions is None:
-            positions, _ = _packing.random_packing(scene)
-        else:
-            positions = np.asarray(positions, float)
-            _packing.validate_configuration(positions, sim.radii, sim.box_length)
-        state = sim.init(np.mod(np.asarray(positions) / sim.box_length, 1.0))
-        if rf is not None and not resume:
-            rf.write_snapshot(np.asarray(positions), sim.radii, 0.0)
+        if resume:
+            res = _runfile.open_for_resume(out)
+            rf = res.run
+            old = rf.read_timeseries() if rf.n_rows else {}
+            for c in COLUMNS:
+                rows[c] = list(old.get(c, []))
+            if res.checkpoint is not None:
+                state = state_from_arrays(sim, res.checkpoint.arrays, res.checkpoint.attrs)
+                k0 = int(res.checkpoint.attrs["chunk"])
+            # else: a file of an older jaxsusp killed before its first checkpoint: restart from strain 0.
+        elif out is not None:
+            if os.path.exists(out):  # overwrite: keep the old file until the new one has a checkpoint
+                d, name = os.path.split(out)
+                tmp_path = os.path.join(d, f".{name}.tmp-{os.getpid()}")
+                if os.path.exists(tmp_path):
+                    os.remove(tmp_path)
+                rf = _runfile.create_run(tmp_path, scene, columns=COLUMNS)
+            else:
+                rf = _runfile.create_run(out, scene, columns=COLUMNS)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+
+    def replace_old():
+        nonlocal rf, tmp_path
+        rf.close()
+        os.replace(tmp_path, out)
+        tmp_path = None
+        rf = _runfile.RunFile.open(out, "r+")
 
     bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_chunks, initial=min(k0, n_chunks), desc="strain", unit="chunk", leave=False)
     t_start = time.perf_counter()
     total_steps = 0
     try:
+        if state is None:
+            if positions is None:
+                positions, _ = _packing.random_packing(scene)
+            else:
+                positions = np.asarray(positions, float)
+                _packing.validate_configuration(positions, sim.radii, sim.box_length)
+            state = sim.init(np.mod(np.asarray(positions) / sim.box_length, 1.0))
+            if rf is not None:
+                rf.write_snapshot(np.asarray(positions), sim.radii, 0.0)
+                arrays, attrs = state_to_arrays(state)
+                attrs["chunk"] = 0
+                rf.write_checkpoint(arrays, attrs)
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=n_chunks, initial=min(k0, n_chunks), desc="strain", unit="chunk", leave=False)
         for k in range(k0, n_chunks):
             target = (k + 1) * d_out
             t0 = time.perf_counter()
-            while True:
-                new, cs = sim.advance(state, p, target)
-                if bool(cs.overflow):
-                    # Reallocate outside jit from the chunk's start: nothing lost.
-                    state = sim.reallocate(state)
-                    continue
-                break
+            # On overflow: reallocated outside jit from the chunk's start, nothing lost.
+            state, new, cs = _nb.advance_until(sim, state, p, target)
             wall = time.perf_counter() - t0
             if not bool(cs.finite):
                 raise SimulationError(
                     f"non-finite state between strain {float(state.strain):.6g} and {target:.6g}; "
                     f"the last good state is in the checkpoint of {out}" if out else "non-finite state"
                 )
-            state = new
-            total_steps += int(cs.steps)
-            row = {"strain": float(state.strain), "time": float(state.time)}
+            row = {"strain": float(new.strain), "time": float(new.time)}
             row.update({key: float(v) for key, v in cs.mean.items()})
+            if row["contact_number"] == 0.0:
+                # No contact in the whole interval: no per-contact mean (the chunk's 0 is not a value).
+                row.update({key: float("nan") for key in PER_CONTACT})
             row.update(
                 steps=int(cs.steps),
                 rejected=int(cs.rejected),
@@ -243,6 +390,9 @@ def run(
                 converged=float(bool(cs.all_converged)),
                 wall_s=wall,
             )
+            _check_chunk(scene, sim, state, new, cs, row, target, out)
+            state = new
+            total_steps += int(cs.steps)
             for c in COLUMNS:
                 rows[c].append(row[c])
             if rf is not None:
@@ -255,6 +405,8 @@ def run(
                     arrays, attrs = state_to_arrays(state)
                     attrs["chunk"] = k + 1
                     rf.write_checkpoint(arrays, attrs)
+                    if tmp_path is not None:
+                        replace_old()
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(eta=f"{row['eta']:.3g}", steps=row["steps"])
@@ -262,11 +414,16 @@ def run(
         sf = steady_from if steady_from is not None else min(0.2 * total, 2.0)
         summary = _summarise(ts, sf)
         if rf is not None:
+            if tmp_path is not None:
+                replace_old()
             rf.write_summary(summary)
     finally:
         if bar is not None:
             bar.close()
         if rf is not None:
             rf.close()
+        if tmp_path is not None and os.path.exists(tmp_path):
+            os.remove(tmp_path)  # the new run failed before its first checkpoint: the old file stays
+        if lock is not None:
+            lock.release()
     return RunResult(scene, ts, summary, sf, state, None if out is None else str(out), time.perf_counter() - t_start, total_steps)
-

@@ -1,12 +1,21 @@
 """Scene: the immutable configuration of one simulation (Lobry et al. 2019, Table 2).
 
-A :class:`Scene` is a frozen, hashable dataclass. It is passed as a *static*
-argument to jitted functions, so every field is a Python float, int, str, bool,
-tuple or None, and the physics flags decide at trace time what is traced at all
-(DESIGN.md: "what it does not need is neither traced nor computed").
+A :class:`Scene` is a frozen, hashable dataclass of Python values (float, int,
+str, bool, tuple or None): what a user writes in a TOML file. It is three things
+(docs/architecture.md "Data flow"):
 
-Units (simulator units, DESIGN.md): length a1 = 1 (small radius), viscosity
-eta0 = 1.
+* :attr:`Scene.structure` (:class:`Structure`): what decides the compiled
+  program (particle counts and box, physics flags, integrator, fixed step); it
+  is the compilation key of :func:`jaxsusp.simulate.make_simulation`, and its
+  flags decide at trace time what is traced at all (a term a scene does not
+  use is neither traced nor computed; docs/numerics.md "What is traced");
+* :meth:`Scene.params`: the physical values (Lc from Gamma, delta_c, hr, nu,
+  the friction law, the imposed stress) as traced, differentiable
+  :class:`jaxsusp.state.Params`;
+* :attr:`Scene.protocol` (:class:`Protocol`): strain, output cadences and seed.
+
+Units (simulator units, docs/physics.md "Units"): length a1 = 1 (small
+radius), viscosity eta0 = 1.
 
 * Rate control (``control = "rate"``): time unit 1/gammadot, so gammadot = 1,
   force unit eta0 a1^2 gammadot and stress unit eta0 gammadot. The reduced shear
@@ -54,6 +63,8 @@ import numpy as np
 
 __all__ = [
     "Scene",
+    "Structure",
+    "Protocol",
     "PHI_RCP",
     "PHI_MAX",
     "FRICTION_LAWS",
@@ -81,6 +92,66 @@ _SIZED_BY = ("n_particles", "box_length")
 
 def _sphere_volume(a):
     return 4.0 / 3.0 * math.pi * a**3
+
+
+@dataclasses.dataclass(frozen=True)
+class Structure:
+    """What decides the compiled program of a scene: shapes, flags and numerical scheme.
+
+    Two scenes with equal structures share one compiled simulation
+    (:func:`jaxsusp.simulate.make_simulation`); they may differ in every
+    physical value (Gamma or the imposed stress, delta_c/hr, nu, the friction
+    coefficients, which enter as traced :class:`jaxsusp.state.Params`), in phi
+    only through the box, and in the run protocol (:class:`Protocol`).
+
+    Attributes: n_small, n_large (counts of a1 = 1 and a2 = size_ratio spheres),
+    box_length (a1), hr (roughness, a1: the asperity range 2 hr sizes the
+    neighbour list without lubrication), the physics flags, the resolved
+    lubrication cut-off, control ("rate" or "stress"), integrator, dt (fixed
+    step in strain, or None), rtol/atol (adaptive), friction_kind (the kind of
+    the friction law: its pytree structure; None without a law).
+    """
+
+    n_small: int
+    n_large: int
+    size_ratio: float
+    box_length: float
+    hr: float
+    lubrication: bool
+    contact: bool
+    friction: bool
+    far_field: bool
+    lubrication_cutoff: float
+    control: str
+    integrator: str
+    dt: float | None
+    rtol: float
+    atol: float
+    friction_kind: str | None
+
+    @property
+    def n_particles(self) -> int:
+        return self.n_small + self.n_large
+
+    def radii(self) -> np.ndarray:
+        """Particle radii, shape (N,), float64, in a1: n_small ones then n_large size_ratio."""
+        return np.concatenate([np.full(self.n_small, 1.0), np.full(self.n_large, self.size_ratio)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """The run protocol of a scene (nothing here is compiled).
+
+    strain: total strain; output_every, checkpoint_every, snapshot_every:
+    intervals in strain (time-series rows, resumable checkpoints, snapshots of
+    the positions); seed: seed of the initial packing.
+    """
+
+    strain: float
+    output_every: float
+    checkpoint_every: float
+    snapshot_every: float
+    seed: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,7 +379,44 @@ class Scene:
     # -------------------------------------------------------------- derived
     def radii(self) -> np.ndarray:
         """Particle radii, shape (N,), float64, in a1: n_small ones then n_large size_ratio."""
-        return np.concatenate([np.full(self.n_small, 1.0), np.full(self.n_large, self.size_ratio)])
+        return self.structure.radii()
+
+    @property
+    def structure(self) -> Structure:
+        """The compile-deciding part of the scene (the compilation key)."""
+        return Structure(
+            n_small=self.n_small, n_large=self.n_large, size_ratio=self.size_ratio,
+            box_length=self.box_length, hr=self.hr, lubrication=self.lubrication, contact=self.contact,
+            friction=self.friction, far_field=self.far_field,
+            lubrication_cutoff=self.resolved_lubrication_cutoff, control=self.control,
+            integrator=self.integrator, dt=self.dt, rtol=self.rtol, atol=self.atol,
+            friction_kind=None if self.mu is None else self.mu[0])
+
+    @property
+    def protocol(self) -> Protocol:
+        """The run protocol: strain, output cadences and seed."""
+        return Protocol(self.strain, self.output_every, self.checkpoint_every, self.snapshot_every, self.seed)
+
+    def params(self):
+        """The scene's physical values as traced :class:`jaxsusp.state.Params`
+        (simulator units: Lc = 6 pi / Gamma under rate control, 6 pi under stress
+        control, where ``stress`` is the imposed reduced stress; gammadot = 1).
+        Without a friction law: constant mu = 0."""
+        import jax.numpy as jnp  # lazy: keeps scene import light
+
+        from jaxsusp import friction as _friction
+        from jaxsusp.state import Params
+
+        stress = self.target_stress if self.control == "stress" else 0.0
+        return Params(
+            lc=jnp.asarray(self.lc, float),
+            delta_c=jnp.asarray(self.delta_c, float),
+            hr=jnp.asarray(self.hr, float),
+            nu=jnp.asarray(self.nu, float),
+            friction_law=self.friction_law() if self.mu is not None else _friction.constant(0.0),
+            gammadot=jnp.asarray(1.0, float),
+            stress=jnp.asarray(stress, float),
+        )
 
     @property
     def lc(self) -> float:
@@ -409,7 +517,9 @@ class Scene:
 
     @classmethod
     def from_toml_string(cls, text: str) -> "Scene":
-        """Parse a flat TOML document (see :meth:`to_toml_string`)."""
+        """Parse a flat TOML document (see :meth:`to_toml_string`); a leading UTF-8 BOM is ignored."""
+        if text.startswith("\ufeff"):
+            text = text[1:]
         try:
             d = tomllib.loads(text)
         except tomllib.TOMLDecodeError as err:
@@ -422,7 +532,10 @@ class Scene:
         with open(path, "rb") as fh:
             data = fh.read()
         try:
-            d = tomllib.loads(data.decode("utf-8"))
+            # utf-8-sig: a UTF-8 byte-order mark (editors on Windows write one) is accepted.
+            d = tomllib.loads(data.decode("utf-8-sig"))
+        except UnicodeDecodeError as err:
+            raise ValueError(f"Scene: {path} is not UTF-8 text: {err}") from err
         except tomllib.TOMLDecodeError as err:
             raise ValueError(f"Scene: invalid TOML in {path}: {err}") from err
         return cls.from_dict(d)

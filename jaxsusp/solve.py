@@ -1,7 +1,7 @@
 """Matrix-free preconditioned conjugate gradients with convergence information.
 
 ``jax.scipy.sparse.linalg.cg`` returns no convergence information, so a failure
-would be silent (DESIGN.md); this solver reports iterations, the relative
+would be silent (docs/numerics.md, "The velocity solve"); this solver reports iterations, the relative
 residual and a converged flag, as traced values the caller checks outside jit.
 The loop is a ``lax.while_loop``: forward-mode differentiation (``jax.jvp``,
 ``jax.jacfwd``) goes through it, which is what the inverse problem uses.

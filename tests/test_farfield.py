@@ -1,4 +1,5 @@
-"""Tests of jaxsusp.farfield: FCM far field + lubrication/contact correction (issue 4).
+"""Tests of jaxsusp.farfield: FCM far field + lubrication/contact correction
+(docs/physics.md, "Far field (FCM)"; docs/numerics.md, "Far field: GMRES").
 
 References: exact two-sphere resistance (jaxsusp.lubrication.resistance_scalars,
 Jeffrey & Onishi 1984); the FCM lattice result for one sphere per periodic cube

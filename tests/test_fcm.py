@@ -16,7 +16,7 @@ Derivations used (one Gaussian FCM sphere, radius a, in a periodic cube L, V = L
   so mu_t 6 pi eta a = 1 - 2.837297 (a/L) + 4 pi a sigma^2 / L^3
                      = 1 - 2.837297 (a/L) + 4 (a/L)^3   (sigma^2 = a^2/pi),
   with no (a/L)^6 term (the rigid sphere has 4 pi/3 = 4.18879 and -27.36 (a/L)^6,
-  shared/reference/README.md). No stresslet is induced: the strain at a sphere
+  Hasimoto 1959; Sangani & Acrivos 1982). No stresslet is induced: the strain at a sphere
   from its own cubic image lattice vanishes by inversion symmetry.
 * Rotation. mu_r = (1/eta V) sum_{k != 0} (1/6) exp(-k^2 sigma_D^2), and
   (1/V) sum_{k != 0} exp(-k^2 sigma_D^2) - int = -1/V + O(exp(-L^2/4 sigma_D^2)), so
@@ -691,7 +691,8 @@ def test_bad_input_raises_value_error():
 
 # ----------------------------------------------------------------------------
 # FCM's own pair in unbounded fluid (jaxsusp.fcm_pair), the part of the pair
-# resistance that the FCM scene's lubrication correction subtracts (issue 4)
+# resistance that the FCM scene's lubrication correction subtracts
+# (docs/physics.md, "Far field (FCM)")
 # ----------------------------------------------------------------------------
 def _fourier_stokeslet(x, tau2):
     """Reference 4: G from its 1-D radial Fourier integral (no closed form used):

@@ -15,7 +15,8 @@ def loglog_slope(f, x1, x2):
 
 # ----------------------------------------------------------------------------- Brizmer, eq. 2.11
 def test_brizmer_reference_points():
-    # shared/reference/README.md (eq. 2.11 of the paper): P/Lc = 1 -> 1.024, P/Lc = 1000 -> 0.2713.
+    # Eq. 2.11 of the paper evaluated (docs/physics.md, "Friction laws"): P/Lc = 1 -> 1.024,
+    # P/Lc = 1000 -> 0.2713.
     assert brizmer(1.0, 1.0) == pytest.approx(1.024, abs=5e-4)
     assert brizmer(1000.0, 1.0) == pytest.approx(0.2713, abs=5e-5)
     # only the ratio Fn/Lc matters (46 nN: the paper's section 5 value of Lc)

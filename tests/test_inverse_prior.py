@@ -107,7 +107,7 @@ def test_table3_prior_propagates_into_the_law(curves, fixed_fit):
 
 
 def test_chain_from_a_measured_stress_scale_covers_the_truth():
-    """The issue's chain end to end: data from Sigma_c = 9.53 Pa and stress_scale = 1.69;
+    """The section-5 chain (docs/physics.md, "Inversion of flow curves") end to end: data from Sigma_c = 9.53 Pa and stress_scale = 1.69;
     the 'simulations' measure stress_scale with a log-normal error of 0.3 (a seeded draw
     per data set); the fit with that prior returns Sigma_c within its own error over
     8 seeds. Bounds: |pull| < 3.5 each and mean square < 2.5 (the pulls are N(0, 1):

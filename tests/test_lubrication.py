@@ -20,7 +20,8 @@ Exact references (none of them is the module's own formula):
 * The equal-sphere near-field constants of Jeffrey & Onishi (1984), also quoted
   by Kim & Karrila (1991, ch. 11), e.g. X11A = 1/(4 xi) + (9/40) ln(1/xi)
   + 0.995419 + (3/112) xi ln(1/xi); they are truncated sums good to ~1e-4.
-* Lubrication theory: DESIGN.md's g1, g2 and Reynolds' squeeze force
+* Lubrication theory: the singular coefficients g1, g2 (c1, c2 of
+  docs/physics.md, "Lubrication") and Reynolds' squeeze force
   F = 6 pi eta R*^2 U/s, R* = a_i a_j/(a_i + a_j).
 """
 import math
@@ -230,7 +231,7 @@ def test_equal_sphere_near_field_constants_jeffrey_onishi():
 
 
 def test_design_md_singular_coefficients():
-    """g1, g2 of DESIGN.md (Jeffrey & Onishi 1984) at lam = 1.4."""
+    """g1, g2 as written in docs/physics.md, "Lubrication" (Jeffrey & Onishi 1984) at lam = 1.4."""
     lam = 1.4
     c = lub.near_field_coefficients(lam)
     assert c["XA11"][0] == pytest.approx(2 * lam**2 / (1 + lam) ** 3, rel=1e-14)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxsusp import runfile
-from jaxsusp.cli import main as cli_main
+from inverse.cli import jaxsusp_main as cli_main
 from jaxsusp.packing import random_packing
 from jaxsusp.runner import COLUMNS, run
 from jaxsusp.scene import Scene

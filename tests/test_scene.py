@@ -108,7 +108,7 @@ def test_friction_law_constant_and_brizmer():
     s = make(mu=("constant", 0.5))
     law = s.friction_law()
     np.testing.assert_allclose(np.asarray(law.mu(jnp.array([0.1, 10.0]), s.lc)), 0.5)
-    # Brizmer law reference points (shared/reference/README.md, eq. 2.11):
+    # Brizmer law reference points (eq. 2.11 evaluated; docs/physics.md, "Friction laws"):
     # P/Lc = 1 -> 1.024, P/Lc = 1000 -> 0.2713.
     b = make(mu=("brizmer",))
     assert b.mu == ("brizmer", 0.27, 0.35)

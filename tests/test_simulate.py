@@ -1,5 +1,5 @@
 """The sheared suspension: balance, conservation, stress, control modes, reversibility,
-folding, determinism and compilation (paper section 2; DESIGN.md)."""
+folding, determinism and compilation (paper section 2; docs/physics.md, docs/numerics.md)."""
 import dataclasses
 
 import jax
@@ -304,3 +304,52 @@ def test_elastic_contacts_keep_their_stick_at_low_gamma():
     unbounded, _ = _sliding_fraction(make_simulation(scene, compression_fraction=None), scene, 0.01, 0.5, 0.5)
     assert abs(low - plastic) < 0.1, (low, plastic)
     assert unbounded > plastic + 0.3, (unbounded, plastic)  # the defect the bound removes
+
+
+def test_adaptive_integrator_agrees_with_fine_fixed_steps():
+    """diffrax Tsit5 (adaptive, PID) against explicit Euler at a 10x finer fixed step over
+    the same short strain from the same packing: the strain-averaged stresses agree to
+    the adaptive tolerance's order, the springs stay on the Coulomb cone."""
+    base = dict(phi=0.40, n_particles=30, mu=("constant", 0.5), reduced_shear_rate=1.0)
+    strain = 0.004
+    out = {}
+    for name, kw in (("adaptive", dict(integrator="adaptive", rtol=1e-5, atol=1e-9)),
+                     ("fine", dict(integrator="euler", dt=2e-5))):
+        scene = Scene(**base, **kw)
+        sim = make_simulation(scene)
+        x, _ = random_packing(scene)
+        _, st, cs = nb.advance_until(sim, sim.init(x / scene.box_length), sim.params, strain)
+        assert bool(cs.finite) and bool(cs.all_converged)
+        assert abs(float(st.strain) - strain) < 1e-9
+        out[name] = (cs, sim.evaluate(st, sim.params))
+    ad, fine = out["adaptive"][0], out["fine"][0]
+    assert 0 < int(ad.steps) < int(fine.steps)
+    for key in ("eta", "eta_hydro", "N1"):
+        np.testing.assert_allclose(float(ad.mean[key]), float(fine.mean[key]), rtol=2e-3, atol=2e-3, err_msg=key)
+    ev = out["adaptive"][1]
+    c = ev.contacts
+    limit = c.mu * c.fn
+    assert bool(jnp.all(jnp.where(c.closed, jnp.linalg.norm(c.ft, axis=-1) <= limit * (1 + 1e-9) + 1e-12, True)))
+
+
+def test_scenes_of_one_structure_share_one_compilation():
+    """The Scene's structure is the compilation key: scenes that differ only in traced
+    values (Gamma, delta_c/hr, nu, friction coefficient, seed, protocol) share the
+    jitted functions and do not retrace; another N or another flag does not share."""
+    a = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1.0)
+    b = a.replace(reduced_shear_rate=0.1, delta_c_over_hr=0.1, nu=0.3, mu=("constant", 0.4), seed=3, strain=5.0)
+    assert a.structure == b.structure and hash(a.structure) == hash(b.structure)
+    sa, sb = make_simulation(a), make_simulation(b)
+    assert sa.advance is sb.advance and sa.evaluate is sb.evaluate
+    assert float(sb.params.lc) == pytest.approx(6 * np.pi / 0.1)
+    assert float(sb.params.delta_c) == pytest.approx(0.1 * b.hr)
+    x, _ = random_packing(a)
+    st = sa.init(x / a.box_length)
+    _, st1, _ = nb.advance_until(sa, st, sa.params, 1e-3)
+    size = sa.advance._cache_size()
+    _, st2, cs = nb.advance_until(sb, st1, sb.params, 2e-3)
+    assert bool(cs.finite) and sa.advance._cache_size() == size
+    for other in (a.replace(n_particles=41), a.replace(friction=False, mu=None), a.replace(integrator="euler"),
+                  a.replace(mu=("brizmer", 0.27, 0.35))):
+        assert other.structure != a.structure
+    assert make_simulation(a.replace(n_particles=41)).advance is not sa.advance

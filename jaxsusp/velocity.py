@@ -1,0 +1,302 @@
+"""The velocity solve of one configuration: forces, the mobility problem, stresses.
+
+Inertia-free balance of every particle (F_h + F_c = 0, T_h + T_c = 0; paper
+eqs 2.1-2.2, docs/physics.md "Force balance"):
+
+    R_FU V = gammadot R_FE : E_hat + F_c(x, Y)
+
+with R_FU the near-field resistance (drag + lubrication, jaxsusp.hydrodynamics)
+solved by preconditioned CG (jaxsusp.solve), or with the far field the coupled
+FCM + correction problem (jaxsusp.farfield) solved by GMRES. Both sit behind one
+interface, :class:`FlowSolver`, so rate and stress control are written once
+(:func:`solve_flow`): under stress control the solve is split,
+V = gammadot V_1 + V_c (R V_1 = R_FE : E_hat, R V_c = F_c), and gammadot is the
+rate at which the shear stress equals the imposed one.
+
+With a step ``dt`` (implicit integrator) the contact springs are linearised
+(backward Euler): the balance holds for the forces at the END of the step,
+F_c + dt dF_c/dt(V), so the stiffness dt J^T k J joins the resistance
+(docs/numerics.md "Implicit contact springs").
+
+What a scene does not use is not traced: without lubrication no pair resistance,
+without contact no contact law, without friction no tangential spring.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import contact_forces as _cf
+from . import hydrodynamics as _hyd
+from . import neighbours as _nb
+from . import observables as _obs
+from . import solve as _solve
+from .state import Evaluation
+
+__all__ = ["SolveSettings", "FlowSolution", "FlowSolver", "near_field_solver", "far_field_solver", "solve_flow",
+           "make_evaluate"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveSettings:
+    """Settings of the velocity solve (static).
+
+    cg_tol, cg_maxiter: CG (near field) or GMRES (far field) tolerance and cap.
+    direct_fallback: where CG does not converge within cg_maxiter (a stiff,
+      jammed contact network), solve the same system by dense Cholesky
+      (N <= 500, near field only; counted in ChunkStats.direct_solves).
+    range_fraction: capacity of the pairs within range (lubrication cut-off or
+      asperity range) as a fraction of the neighbour list's pair slots (about
+      0.2 are in range at phi = 0.45); more is reported as overflow and the
+      caller reallocates (jaxsusp.neighbours.advance_until).
+    """
+
+    cg_tol: float = 1e-6
+    cg_maxiter: int = 400
+    direct_fallback: bool = True
+    range_fraction: float = 0.4
+
+
+class FlowSolution(NamedTuple):
+    """One solve of the mobility problem for forcing b at shear rate g.
+
+    velocity: (N, 6) disturbance velocities and angular velocities;
+    stresslets: (N, 3, 3) particle stresslets of that flow (Einstein part included);
+    info: jaxsusp.solve.SolveInfo; s_next: FCM stresslets to warm-start the
+    next far-field solve (None in the near field); direct: () bool, the dense
+    fallback was used (False where it does not exist).
+    """
+
+    velocity: jax.Array
+    stresslets: jax.Array
+    info: object
+    s_next: object
+    direct: jax.Array
+
+
+class FlowSolver(NamedTuple):
+    """The mobility problem of one configuration, near or far field.
+
+    solve(b, g, x0, s0) -> FlowSolution: velocities for the force/torque
+      forcing b (N, 6) at shear rate g (x0, s0: warm starts or None);
+    superpose(g, sol_1, sol_c) -> (velocity, stresslets): the flow
+      g V_1 + V_c of two solutions (stress control);
+    fft_round_trips: None, or the far-field FFT count of a list of infos.
+    """
+
+    solve: Callable
+    superpose: Callable
+    fft_round_trips: Callable | None
+
+
+def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_dense, settings: SolveSettings):
+    """CG on the near-field operator ``op`` (drag + lubrication [+ dt springs]).
+
+    nf: the lubrication blocks (stresslets come from them); precond: block
+    Jacobi of ``op``; iterative_needed: False where ``op`` is the diagonal drag
+    (the preconditioner is then the exact inverse); direct_dense: None or a
+    function returning the dense matrix for the Cholesky fallback.
+    """
+    apply = lambda v: hydro.apply(op, v)  # noqa: E731
+    never = jnp.zeros((), bool)
+
+    def velocities(b, x0):
+        if not iterative_needed:
+            return precond(b), _solve.SolveInfo(jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool)), never
+        iterative = lambda b_, x0_: _solve.pcg(apply, b_, precond, x0=x0_, tol=settings.cg_tol,  # noqa: E731
+                                               maxiter=settings.cg_maxiter)
+        if direct_dense is None:
+            x, info = iterative(b, x0)
+            return x, info, never
+        return _solve.with_direct_fallback(iterative, direct_dense, settings.cg_tol)(b, x0)
+
+    def solve(b, g, x0, s0=None):
+        v, info, direct = velocities(b, x0)
+        return FlowSolution(v, hydro.stresslets(nf, v, g), info, None, direct)
+
+    def superpose(g, sol_1, sol_c):
+        v = g * sol_1.velocity + sol_c.velocity
+        return v, hydro.stresslets(nf, v, g)
+
+    return FlowSolver(solve, superpose, None)
+
+
+def far_field_solver(ff, hydro, nf, x_cart, offset, op, precond):
+    """GMRES on the FCM far field coupled with the near-field correction (jaxsusp.farfield):
+    (I + M R_corr) V = M b + V_shear, R_corr = ``op`` minus drag."""
+    apply = lambda v: hydro.apply(op, v)  # noqa: E731
+
+    def solve(b, g, x0, s0=None):
+        sol = ff.solve(x_cart, offset, apply, precond, b, g, x0, s0)
+        # FCM stresslets (Einstein part included) + the correction's pair part.
+        s_tot = sol.stresslets + hydro.stresslets(nf, sol.velocity, g) - g * ff.einstein
+        return FlowSolution(sol.velocity, s_tot, sol.info, sol.stresslets, jnp.zeros((), bool))
+
+    def superpose(g, sol_1, sol_c):
+        return g * sol_1.velocity + sol_c.velocity, g * sol_1.stresslets + sol_c.stresslets
+
+    return FlowSolver(solve, superpose, lambda infos: sum(i.fft_round_trips for i in infos))
+
+
+def solve_flow(solver: FlowSolver, forcing_e, f_c, p, *, stress_control: bool, volume: float, contact_shear,
+               v_guess, s_guess):
+    """Velocities and shear rate of the balance, rate or stress control (written once).
+
+    Args:
+      forcing_e: (N, 6) forcing per unit shear rate (R_FE : E_hat plus the
+        implicit springs' affine part); f_c: (N, 6) contact forces.
+      p: Params (p.gammadot under rate control, p.stress the imposed reduced
+        shear stress under stress control).
+      contact_shear(v, g, with_forces) -> () the contact shear stress of the flow
+        (v, g), counting the current contact forces or only their change over
+        the step (None without contacts). The contact stress is affine in
+        gammadot, so under stress control it splits like the velocity.
+      v_guess, s_guess: warm starts of a rate-controlled solve.
+    Returns:
+      (velocity (N, 6), stresslets (N, 3, 3), gammadot (), solutions tuple).
+    """
+    if not stress_control:
+        g = p.gammadot
+        sol = solver.solve(g * forcing_e + f_c, g, v_guess, s_guess)
+        return sol.velocity, sol.stresslets, g, (sol,)
+    sol_1 = solver.solve(forcing_e, 1.0, None)
+    sol_c = solver.solve(f_c, 0.0, None)
+    eta_1 = 1.0 + jnp.sum(sol_1.stresslets[:, 0, 1]) / volume
+    sig_c = jnp.sum(sol_c.stresslets[:, 0, 1]) / volume
+    if contact_shear is not None:
+        eta_1 = eta_1 + contact_shear(sol_1.velocity, 1.0, False)
+        sig_c = sig_c + contact_shear(sol_c.velocity, 0.0, True)
+    g = (p.stress - sig_c) / eta_1
+    v, s = solver.superpose(g, sol_1, sol_c)
+    return v, s, g, (sol_1, sol_c)
+
+
+def _solve_info(solutions):
+    """Iterations (summed), worst residual, all converged, dense fallbacks used."""
+    infos = [s.info for s in solutions]
+    iterations = sum(i.iterations for i in infos)
+    if len(infos) == 1:
+        residual, converged = infos[0].residual, infos[0].converged
+    else:
+        residual = jnp.maximum(infos[0].residual, infos[1].residual)
+        converged = infos[0].converged & infos[1].converged
+    return iterations, residual, converged
+
+
+def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lubrication: bool, gap_cutoff: float,
+                  hr: float, stress_control: bool, hydro, ff, settings: SolveSettings):
+    """Build (evaluate, geometry) of one scene.
+
+    evaluate(state, p, dt=None, listed=None) -> Evaluation: one velocity solve;
+    geometry(state) -> PairGeometry of every listed pair, masked to the range.
+
+    Args:
+      radii: (N,) particle radii (a1); box_length: L (a1).
+      contact, friction, lubrication: the scene's physics flags.
+      gap_cutoff: lubrication cut-off in units of the pair mean radius;
+        hr: roughness (a1; the asperity range 2 hr bounds the pairs without
+        lubrication).
+      hydro: the near-field model (with the far field: lubrication minus FCM's
+        own pair); ff: the far-field model or None.
+    """
+    n, L, volume = radii.shape[0], float(box_length), float(box_length) ** 3
+    has_contact, has_friction, lub = contact, friction and contact, lubrication
+    use_direct = settings.direct_fallback and n <= 500 and ff is None
+
+    def range_capacity(state):
+        """Static number K of packed pair slots (neighbours.pairs_in_range): a fixed
+        fraction of the list's capacity, so it grows with reallocation; all slots
+        once the list holds every other particle (small boxes: it cannot grow)."""
+        p_cap = state.y.shape[0]
+        if _nb.capacity(state.nbrs) >= n - 1:
+            return p_cap
+        return min(p_cap, max(int(math.ceil(settings.range_fraction * p_cap)), 8))
+
+    def geometry(state):
+        """Geometry of every listed pair, masked to the interaction range."""
+        geom = _nb.pair_geometry(state.u, radii, _nb.pairs(state.nbrs), L, state.offset, jnp.inf)
+        cut = gap_cutoff * 0.5 * (geom.a_i + geom.a_j) if lub else 2.0 * hr
+        return geom._replace(mask=geom.mask & (geom.gap < cut))
+
+    def evaluate(state, p, dt=None, listed=None):
+        """One velocity solve; with ``dt`` the contact springs are linearised over the step.
+        ``listed``: geometry(state) of all listed pairs, if the caller has it."""
+        listed = geometry(state) if listed is None else listed
+        geom, slots, range_overflow = _nb.pairs_in_range(listed, range_capacity(state))
+        implicit = dt is not None and has_contact
+        if has_contact:
+            y = state.y[jnp.minimum(slots, state.y.shape[0] - 1)]
+            cf = _cf.contact_forces(geom, y, p, friction=has_friction)
+            f_c = _cf.particle_forces(geom, cf, n)
+        else:
+            cf = None
+            f_c = jnp.zeros((n, 6))
+        nf = hydro.assemble(geom)
+        if implicit:
+            k = _cf.contact_stiffness(geom, cf, p, friction=has_friction)
+            # Springs and lubrication in one set of pair blocks: one product per CG iteration.
+            springs = dt * _cf.stiffness_pair_blocks(geom, k)
+            op = _hyd.NearField(geom.i, geom.j, springs, None, None, None) if nf is None else nf._replace(fu=nf.fu + springs)
+            # The affine shear compresses and shears the springs too (per unit rate).
+            affine = dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, jnp.zeros((n, 6)), 1.0), n)
+        else:
+            k = None
+            op = nf
+            affine = jnp.zeros((n, 6))
+        precond = _solve.block_jacobi(hydro.diagonal_blocks(op))
+        f_shear = hydro.shear_forcing(nf)
+
+        def effective(cf_, v, g):
+            """Contact forces at the end of the implicit step (those in the balance)."""
+            if not implicit:
+                return cf_
+            fn = cf_.fn + dt * k.kn * _cf.normal_velocity(geom, v, g)
+            ft = cf_.ft
+            if has_friction:
+                ft = ft - dt * k.kt[:, None] * _cf.contact_velocity(geom, v, g)
+            return cf_._replace(fn=fn, ft=ft)
+
+        def contact_shear(v, g, with_forces):
+            cf_ = cf if with_forces else cf._replace(fn=jnp.zeros_like(cf.fn), ft=jnp.zeros_like(cf.ft))
+            mom_n, mom_t, _ = _cf.contact_stress(geom, effective(cf_, v, g))
+            return (mom_n[0, 1] + mom_t[0, 1]) / volume
+
+        if ff is not None:
+            x_cart = _nb.to_cartesian(state.u, L, state.offset)
+            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, op, precond)
+        else:
+            dense = (lambda: hydro.dense(op)) if use_direct else None
+            solver = near_field_solver(hydro, nf, op, precond, iterative_needed=lub or implicit,
+                                       direct_dense=dense, settings=settings)
+        v, s_h, gammadot, sols = solve_flow(
+            solver, f_shear + affine, f_c, p, stress_control=stress_control, volume=volume,
+            contact_shear=contact_shear if has_contact else None, v_guess=state.v_guess, s_guess=state.s_guess)
+        s_guess = sols[0].s_next if (ff is not None and not stress_control) else state.s_guess
+        iters, resid, conv = _solve_info(sols)
+
+        cf_eff = effective(cf, v, gammadot) if has_contact else None
+        f_c_eff = _cf.particle_forces(geom, cf_eff, n) if has_contact else f_c
+        obs = _obs.stress_observables(geom, cf, cf_eff, s_h, gammadot, p, volume=volume, n_particles=n)
+        # Force/torque balance F_h + F_c of the solved velocities, relative to the
+        # force scale of the problem (drag, shear forcing, contacts): F_h alone is
+        # ~0 without contacts.
+        rv, fe_v = hydro.apply(nf, v), gammadot * f_shear
+        scale = jnp.sqrt(jnp.sum(rv**2) + jnp.sum(fe_v**2) + jnp.sum(f_c_eff**2))
+        bal = jnp.sqrt(jnp.sum((fe_v - rv + f_c_eff) ** 2)) / jnp.maximum(scale, 1e-300)
+        real = geom.i != geom.j
+        min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
+        n_c = jnp.sum(cf.closed) if has_contact else jnp.zeros((), jnp.int32)
+        info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap,
+                    n_contacts=n_c, range_overflow=range_overflow)
+        direct = [s.direct for s in sols] if use_direct else []
+        info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct) if direct else jnp.zeros((), jnp.int32)
+        if ff is not None:  # the coupled residual is the balance (velocity form)
+            info["balance"] = resid
+            info["fft_round_trips"] = solver.fft_round_trips([s.info for s in sols])
+        return Evaluation(v, gammadot, cf_eff, geom, slots, obs, info, s_guess)
+
+    return evaluate, geometry
