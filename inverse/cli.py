@@ -8,7 +8,18 @@ DATA.toml beside it), Mooney-Rabinowitsch on rows marked apparent (eq. 4.2),
 Shields-number flags (eq. 4.1) where the density difference is known, the
 joint closure fit of Sigma_c and mu(Fn) (eqs. 3.1-3.5), the per-stress
 alpha0/phi_m/mu_eff table (figures 12, 13, 17); writes FIT.json, prints a
-summary, optionally figures. Exit status 0 on success, 2 on bad input.
+summary (long per-stress tables summarised: at most TABLE_HEAD + TABLE_TAIL
+rows printed, all of them in FIT.json), optionally figures.
+
+Every fit is judged (:func:`inverse.fit.goodness_of_fit`): its verdict, the
+chi2 p-value (or, with estimated errors, the misfit against the scatter along
+each curve) and its threshold ``--p-reject`` (1e-3) are in FIT.json under
+``goodness_of_fit`` and in the summary; parameters at a bound or unphysical
+under ``warnings``.
+
+Exit status: 0 success; 2 bad input (a message naming the file, row, column
+and value); 3 the fit was REJECTED (the model does not describe the data;
+FIT.json is still written, with the verdict) unless ``--accept-misfit``.
 
 :func:`jaxsusp_main` is the ``jaxsusp`` console script: the one place where the
 two packages' command lines meet (``run`` -> :func:`jaxsusp.cli.run_main`,
@@ -23,7 +34,15 @@ import sys
 import jax
 import numpy as np
 
-__all__ = ["USAGE", "build_parser", "jaxsusp_main", "main"]
+__all__ = ["EXIT_BAD_INPUT", "EXIT_REJECTED", "TABLE_HEAD", "TABLE_TAIL", "USAGE", "build_parser",
+           "jaxsusp_main", "main"]
+
+#: Exit status on bad input.
+EXIT_BAD_INPUT = 2
+#: Exit status when the goodness-of-fit test rejects the fit (without --accept-misfit).
+EXIT_REJECTED = 3
+#: Rows of the per-stress table printed before and after the "... N more rows" line.
+TABLE_HEAD, TABLE_TAIL = 30, 10
 
 #: Usage line of the ``jaxsusp`` console script.
 USAGE = "usage: jaxsusp {run,fit} ...   (jaxsusp run --help, jaxsusp fit --help)"
@@ -60,6 +79,14 @@ def build_parser(prog: str = "jaxsusp fit") -> argparse.ArgumentParser:
     parser.add_argument("--material", nargs=3, type=float, metavar=("E", "Y0", "NU"),
                         help="asperity material (Pa, Pa, -) to convert Lc to an asperity radius (eq. 2.4)")
     parser.add_argument("--figures", help="folder for figures (flow curves fig. 16, mu(Fn) fig. 17, figs. 12-13)")
+    parser.add_argument("--p-reject", type=float, default=1e-3,
+                        help="goodness-of-fit threshold: a p-value below it rejects the fit (exit status 3)")
+    parser.add_argument("--accept-misfit", action="store_true",
+                        help="exit 0 even when the goodness-of-fit test rejects the fit (the verdict is still "
+                        "printed and written)")
+    parser.add_argument("--no-unit-check", action="store_true",
+                        help="accept relative viscosities beyond the unit plausibility bound (100 x the "
+                        "frictional jamming limit of Table 3; read_flow_curves(check_units=False))")
     parser.add_argument("--quiet", action="store_true", help="no summary on stdout")
     return parser
 
@@ -74,10 +101,22 @@ def _fmt(v, e=None, fmt="{:.4g}"):
     return f"{fmt.format(v)} +- {fmt.format(e)}"
 
 
-def _table_text(table) -> str:
+def _table_text(table, out: str = "FIT.json") -> str:
+    """The per-stress table; beyond TABLE_HEAD + TABLE_TAIL rows, the first
+    TABLE_HEAD, a "... N more rows" line and the last TABLE_TAIL."""
+    n = table.stress.size
+    flags = getattr(table, "flags", ()) or ("",) * n
     lines = ["  per stress (eq. 3.1 over phi; mu_eff from eq. 3.2 inverted):",
-             "    Sigma [Pa]  n_phi  alpha0            phi_m              mu_eff           Fn [N]"]
-    for i in range(table.stress.size):
+             "    Sigma [Pa]  n_phi  alpha0            phi_m              mu_eff           Fn [N]"
+             + ("      flags" if any(flags) else "")]
+    if n > TABLE_HEAD + TABLE_TAIL + 1:
+        shown = list(range(TABLE_HEAD)) + [None] + list(range(n - TABLE_TAIL, n))
+    else:
+        shown = list(range(n))
+    for i in shown:
+        if i is None:
+            lines.append(f"    ... {n - TABLE_HEAD - TABLE_TAIL} more rows (all {n} in {out}) ...")
+            continue
         mu = _fmt(table.mu_eff[i], table.mu_eff_err[i], "{:.3g}") if table.invertible[i] else "(not invertible)"
         lines.append(
             f"    {table.stress[i]:10.4g}  {int(table.n_phi[i]):5d}  "
@@ -85,12 +124,13 @@ def _table_text(table) -> str:
             f"{_fmt(table.phi_m[i], table.phi_m_err[i], '{:.4f}'):17s}  {mu:16s} "
             + (_fmt(table.fn[i], table.fn_err[i], "{:.3g}") if table.fn_err is not None and table.fn_err[i] > 0
                else f"{table.fn[i]:.3g}")
+            + (f"  {flags[i]}" if flags[i] else "")
         )
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-    """Run ``jaxsusp fit``; returns the exit status (0 ok, 2 bad input)."""
+    """Run ``jaxsusp fit``; returns the exit status (0 ok, 2 bad input, 3 fit rejected)."""
     jax.config.update("jax_enable_x64", True)
     from . import report
     from .fit import fit_flow_curves, per_stress_jamming
@@ -100,8 +140,10 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        if not 0.0 < args.p_reject < 1.0:
+            raise ValueError(f"--p-reject {args.p_reject!r} must lie in (0, 1)")
         curves = read_flow_curves(args.data, eta0=args.eta0, a1=args.a1, metadata=args.metadata,
-                                  min_points_per_phi=args.min_points)
+                                  min_points_per_phi=args.min_points, check_units=not args.no_unit_check)
         n_apparent = int(np.sum(curves.apparent))
         if n_apparent:
             curves = correct_rim_values(curves, window=args.mr_window)
@@ -126,7 +168,7 @@ def main(argv=None) -> int:
         prior = read_closure_prior(args.closure_prior) if args.closure_prior else None
         result = fit_flow_curves(curves, law=args.law, free_closure=tuple(args.free_closure),
                                  sigma_c=args.sigma_c, n_knots=args.knots, a1_err=args.a1_err,
-                                 closure_prior=prior)
+                                 closure_prior=prior, p_reject=args.p_reject)
         ss_err = result.closure_err.get("stress_scale", 0.0) if prior is not None else 0.0
         try:
             table = per_stress_jamming(curves, closure=result.closure, sigma_c=result.sigma_c,
@@ -145,7 +187,7 @@ def main(argv=None) -> int:
         paths = report.write_figures(result, curves, table, args.figures) if args.figures else []
     except ValueError as exc:
         print(f"jaxsusp fit: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     if not args.quiet:
         print(result.summary())
         if n_apparent:
@@ -157,11 +199,21 @@ def main(argv=None) -> int:
         if args.material is not None:
             print(f"  asperity radius (eq. 2.4): {_fmt(hr * 1e9, hr_err * 1e9)} nm")
         if table is not None:
-            print(_table_text(table))
+            print(_table_text(table, args.out))
+            for w in table.warnings:
+                print(f"  WARNING: per-stress table: {w}")
         elif table_note:
             print(f"  per-stress table not computed: {table_note}")
         print(f"  identifiability: {result.identifiability['note']}")
         print(f"  wrote {args.out}" + (f" and {', '.join(paths)}" if paths else ""))
+    if result.rejected:
+        gof = result.goodness_of_fit
+        if args.accept_misfit:
+            print(f"jaxsusp fit: {gof['message']} (accepted anyway: --accept-misfit)", file=sys.stderr)
+            return 0
+        print(f"jaxsusp fit: {gof['message']}\n  (results written to {args.out} with the verdict; exit status "
+              f"{EXIT_REJECTED}; pass --accept-misfit to exit 0 anyway)", file=sys.stderr)
+        return EXIT_REJECTED
     return 0
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from .flowcurve import FlowCurves
 
-__all__ = ["estimate_log_scatter", "log_errors"]
+__all__ = ["estimate_log_scatter", "log_errors", "scatter_pseudo_residuals"]
 
 
 def estimate_log_scatter(curves: FlowCurves) -> float:
@@ -28,6 +28,13 @@ def estimate_log_scatter(curves: FlowCurves) -> float:
     Returns:
       sigma of ln eta (dimensionless).
     """
+    return scatter_pseudo_residuals(curves)[0]
+
+
+def scatter_pseudo_residuals(curves: FlowCurves) -> tuple[float, int]:
+    """:func:`estimate_log_scatter` and the number of pseudo-residuals it pools
+    (what the goodness-of-fit test of an estimated-error fit counts as the
+    scatter estimate's degrees of freedom)."""
     acc, count = 0.0, 0
     for p in curves.phi_values:
         idx = curves.curve_indices(p)
@@ -42,7 +49,7 @@ def estimate_log_scatter(curves: FlowCurves) -> float:
         count += e.size
     if count == 0:
         raise ValueError(f"{curves.source}: no flow curve with 3 points to estimate the scatter from")
-    return math.sqrt(acc / count)
+    return math.sqrt(acc / count), count
 
 
 def log_errors(curves: FlowCurves) -> tuple[np.ndarray, bool, str]:

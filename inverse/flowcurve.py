@@ -25,9 +25,10 @@ stem (``curves.csv`` -> ``curves.toml``) may hold the metadata::
   [provenance]               # free-form
 
 Keyword arguments to :func:`read_flow_curves` take precedence over the TOML
-(a differing value is warned about). Every problem found raises a
-``ValueError`` that names the problem, the file and the row (1-based data row
-and file line).
+(a differing value is warned about). Both files are UTF-8 (a byte-order mark
+at the start, as spreadsheet programs write, is accepted). Every problem found
+raises a ``ValueError`` that names the problem, the file, the row (1-based
+data row and file line), the column or metadata field and the bad value.
 """
 from __future__ import annotations
 
@@ -248,17 +249,20 @@ def _validated(f: dict[str, Any], min_points_per_phi: int, check_units: bool = T
         if v is None:
             scalars[name] = None
             continue
+        origin = (f.get("origins") or {}).get(name)
+        where = f" ({origin})" if origin else ""
         try:
             v = float(v)
         except (TypeError, ValueError):
-            raise ValueError(f"{source}: {name} = {v!r} is not a number [{unit}]") from None
+            raise ValueError(f"{source}: {name} = {v!r}{where} is not a number [{unit}]") from None
         if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{source}: {name} = {v!r} must be a positive number [{unit}]")
+            raise ValueError(f"{source}: {name} = {v!r}{where} must be a positive number [{unit}]")
         scalars[name] = v
     if scalars["a1"] > 1e-2:
+        origin = (f.get("origins") or {}).get("a1")
         raise ValueError(
             f"{source}: a1 = {scalars['a1']:g} m is larger than a centimetre: a1 is in metres "
-            "(16 um is 16e-6)"
+            "(16 um is 16e-6)" + (f"; value taken {origin}" if origin else "")
         )
 
     # Unit sanity: a suspension is more viscous than its solvent, and at
@@ -281,7 +285,7 @@ def _validated(f: dict[str, Any], min_points_per_phi: int, check_units: bool = T
             f"implausibly large at phi = {phi[r]:g}; check the units (is viscosity_Pa_s "
             f"in mPa s?): the bound is {_eta_rel_bound(phi[r:r + 1])[0]:.3g}, 100 x the frictional "
             "jamming limit 1/(1 - phi/phi_m_inf)^2 of Table 3; if the units are right, pass "
-            "check_units=False"
+            "check_units=False (read_flow_curves, flow_curves_from_arrays) or --no-unit-check (jaxsusp fit)"
         )
 
     shear_rate = f.get("shear_rate")
@@ -414,10 +418,24 @@ def flow_curves_from_arrays(
     )
 
 
-def _read_metadata(path: str) -> dict[str, Any]:
+def _read_text(path: str, what: str) -> str:
+    """The UTF-8 text of ``path`` (a leading byte-order mark dropped)."""
+    with open(path, "rb") as fh:
+        raw = fh.read()
     try:
-        with open(path, "rb") as fh:
-            meta = tomllib.load(fh)
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ValueError(
+            f"{path}: the {what} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}, line "
+            f"{line}); save it as UTF-8 (e.g. 'CSV UTF-8' in a spreadsheet)"
+        ) from None
+
+
+def _read_metadata(path: str) -> dict[str, Any]:
+    text = _read_text(path, "metadata file")
+    try:
+        meta = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
     unknown = sorted(set(meta) - set(_METADATA_KEYS))
@@ -427,7 +445,8 @@ def _read_metadata(path: str) -> dict[str, Any]:
         )
     for key in _METADATA_FLOATS:
         if key in meta and (isinstance(meta[key], bool) or not isinstance(meta[key], (int, float))):
-            raise ValueError(f"{path}: {key} = {meta[key]!r} must be a number")
+            raise ValueError(f"{path}: {key} = {meta[key]!r} must be a number (the field {key}; write it "
+                             "without quotes)")
     if "apparent" in meta and not isinstance(meta["apparent"], bool):
         raise ValueError(f"{path}: apparent = {meta['apparent']!r} must be true or false")
     return meta
@@ -467,8 +486,8 @@ def read_flow_curves(
     if os.path.isfile(meta_path):
         meta = _read_metadata(meta_path)
 
-    with open(path, newline="") as fh:
-        rows = [(i + 1, line) for i, line in enumerate(fh)]
+    text = _read_text(path, "flow-curve file")
+    rows = [(i + 1, line) for i, line in enumerate(text.split("\n"))]
     data_rows = [(ln, line) for ln, line in rows if line.strip() and not line.lstrip().startswith("#")]
     if not data_rows:
         raise ValueError(f"{path}: empty file (no header)")
@@ -476,9 +495,17 @@ def read_flow_curves(
     columns = [c.strip() for c in next(csv.reader([header]))]
     missing = [c for c in REQUIRED_COLUMNS if c not in columns]
     if missing:
+        hint = ""
+        sep = next((d for d in (";", "\t", "|") if d in header), None)
+        if len(columns) == 1 and sep is not None:
+            hint = f"; the header looks {sep!r}-separated: flow-curve files are comma-separated"
+        elif any(("mpa" in c.lower() or "kpa" in c.lower() or "cp" == c.lower().rsplit("_", 1)[-1])
+                 for c in columns):
+            hint = ("; the columns are in SI units: viscosity_Pa_s in Pa s (mPa s / 1000), "
+                    "stress_Pa in Pa (kPa x 1000)")
         raise ValueError(
             f"{path}: missing column(s) {missing} in the header (line {header_line}); found "
-            f"{columns}; required {list(REQUIRED_COLUMNS)}, optional {list(OPTIONAL_COLUMNS)}"
+            f"{columns}; required {list(REQUIRED_COLUMNS)}, optional {list(OPTIONAL_COLUMNS)}{hint}"
         )
     dup = sorted({c for c in columns if columns.count(c) > 1})
     if dup:
@@ -502,7 +529,8 @@ def read_flow_curves(
                 ) from None
             if math.isnan(v):
                 raise ValueError(
-                    f"{path}: row {row_no + 1} (line {ln}): column '{c}' is NaN or empty"
+                    f"{path}: row {row_no + 1} (line {ln}): column '{c}' is NaN or empty (the cell is "
+                    f"{text!r}; every row needs a number there)"
                 )
             values[c].append(v)
         lines.append(ln)
@@ -512,9 +540,14 @@ def read_flow_curves(
             f"{path}: both an 'apparent' column and 'apparent' in {meta_path}: give one of them"
         )
 
+    origins = {}
+
     def pick(arg, key, name):
         if arg is None:
+            if key in meta:
+                origins[name] = f"from {key} in {meta_path}"
             return meta.get(key)
+        origins[name] = f"from the {name} argument (jaxsusp fit --{name})"
         if key in meta and not math.isclose(float(arg), float(meta[key]), rel_tol=1e-9):
             warnings.warn(
                 f"{name} = {arg} given as argument overrides {key} = {meta[key]} of {meta_path}",
@@ -539,6 +572,9 @@ def read_flow_curves(
             lines=lines,
             source=path,
             description=str(meta.get("description", "")),
+            origins={**origins, **{k: f"from {key} in {meta_path}" for k, key in
+                                   (("particle_radius", "particle_radius_m"), ("delta_rho", "delta_rho_kg_m3"),
+                                    ("plate_radius", "plate_radius_m"), ("gap", "gap_m")) if key in meta}},
         ),
         min_points_per_phi=min_points_per_phi,
         check_units=check_units,

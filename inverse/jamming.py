@@ -46,6 +46,12 @@ class JammingTable:
       error_model: how sigma(ln eta) was obtained.
       fn_err: one-sigma error of fn from that of stress_scale (zeros when
         stress_scale is taken as exact).
+      flags: (L,) per level, a comma-separated list of problems ("" if none):
+        "phi_m>1" (unphysical), "phi_m at bound" (phi_m within its error, or
+        1e-3, of the level's largest phi: the fit's constraint), "misfit"
+        (the level's chi2 p-value below 1e-3/L: the L levels tested together),
+        "not determined" (alpha0 or the error of phi_m not finite).
+      warnings: the flags summarised over the levels (printed and in the JSON).
     """
 
     stress: np.ndarray
@@ -64,6 +70,8 @@ class JammingTable:
     fn: np.ndarray
     error_model: str
     fn_err: np.ndarray | None = None
+    flags: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         """JSON-ready dict of lists (null for NaN/inf: for mu_eff_hi it means unbounded)."""
@@ -84,6 +92,8 @@ class JammingTable:
             "Fn_N": json_array(self.fn),
             "Fn_err_N": json_array(self.fn_err if self.fn_err is not None else np.zeros_like(self.fn)),
             "error_model": self.error_model,
+            "flags": list(self.flags),
+            "warnings": list(self.warnings),
         }
         return out
 
@@ -119,6 +129,11 @@ def _interpolate_levels(curves: FlowCurves, sigma_log: np.ndarray, levels: np.nd
         y = np.log(curves.viscosity[idx])
         s = sigma_log[idx]
         tol = 1e-12 * max(1.0, abs(x[0]), abs(x[-1]))
+        if idx.size == 1:
+            # A one-point curve spans only its own stress.
+            valid[:, j] = np.abs(x_levels - x[0]) <= tol
+            log_eta[:, j], sig[:, j] = y[0], s[0]
+            continue
         inside = (x_levels >= x[0] - tol) & (x_levels <= x[-1] + tol)
         k = np.clip(np.searchsorted(x, x_levels) - 1, 0, x.size - 2)
         w = np.clip((x[k + 1] - x_levels) / (x[k + 1] - x[k]), 0.0, 1.0)
@@ -198,6 +213,45 @@ def _invert_jamming(pm, pm_err, closure):
     return mu, dmu, inv(pm + pm_err), inv(pm - pm_err)
 
 
+#: Family-wise p-value of the levels' chi2 (each level tested at LEVEL_P_REJECT/L)
+#: below which an eq. 3.1 fit is flagged as a misfit.
+LEVEL_P_REJECT = 1e-3
+
+
+def _level_flags(levels, pm, pm_err, chi2, valid, phis, alpha0) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Per-level flags of the eq. 3.1 fits and their summary as warnings."""
+    from scipy import stats
+
+    phi_max = np.max(np.where(valid, phis[None, :], 0.0), axis=1)
+    n_phi = valid.sum(axis=1)
+    dof = n_phi - 2
+    p_level = np.where(dof > 0, stats.chi2.sf(np.asarray(chi2, float), np.maximum(dof, 1)), 1.0)
+    rows = []
+    for k in range(levels.size):
+        f = []
+        if not (np.isfinite(alpha0[k]) and np.isfinite(pm[k]) and np.isfinite(pm_err[k])):
+            f.append("not determined")
+        if not np.isfinite(pm[k]) or pm[k] > 1.0:
+            f.append("phi_m>1")
+        elif pm[k] - phi_max[k] <= max(1e-3, float(pm_err[k]) if np.isfinite(pm_err[k]) else 0.0):
+            f.append("phi_m at bound")
+        if not p_level[k] >= LEVEL_P_REJECT / max(levels.size, 1):
+            f.append("misfit")
+        rows.append(",".join(f))
+    warnings = []
+    for flag, text in (("not determined", "eq. 3.1 fit not determined (alpha0 or the error of phi_m not finite)"),
+                       ("phi_m>1", "phi_m > 1 (unphysical: a volume fraction)"),
+                       ("phi_m at bound", "phi_m at its bound, the largest phi of the level (not a measured "
+                        "jamming fraction)"),
+                       ("misfit", f"eq. 3.1 does not describe the data (chi2 p-value < {LEVEL_P_REJECT:g}/L, "
+                        "L levels tested together)")):
+        hit = [k for k, r in enumerate(rows) if flag in r.split(",")]
+        if hit:
+            where = ", ".join(f"{levels[k]:.3g}" for k in hit[:5]) + (", ..." if len(hit) > 5 else "")
+            warnings.append(f"{text} at {len(hit)} of {levels.size} stress levels (Sigma = {where} Pa)")
+    return tuple(rows), tuple(warnings)
+
+
 def per_stress_jamming(
     curves: FlowCurves,
     *,
@@ -267,6 +321,7 @@ def per_stress_jamming(
     invertible = (pm > c.phi_m_inf) & (pm < c.phi_m0)
     pm_safe = np.where(invertible, pm, 0.5 * (c.phi_m_inf + c.phi_m0))
     mu, dmu, mu_lo, mu_hi = (np.asarray(a) for a in _invert_jamming(jnp.asarray(pm_safe), jnp.asarray(pm_err), c))
+    flags, table_warnings = _level_flags(levels, pm, pm_err, chi2, valid, phis, alpha0)
     nan = np.full(levels.shape, np.nan)
     fn = 6.0 * math.pi * curves.a1**2 * levels / c.stress_scale
     return JammingTable(
@@ -286,5 +341,7 @@ def per_stress_jamming(
         fn=fn,
         error_model=error_model,
         fn_err=fn * (stress_scale_err / c.stress_scale),
+        flags=flags,
+        warnings=table_warnings,
     )
 

@@ -24,6 +24,9 @@ if TYPE_CHECKING:
 
 __all__ = ["FitResult"]
 
+#: How the summary names the physical parameters of ``identifiability["identified"]``.
+_DISPLAY = {"sigma_c": "Sigma_c", "Lc": "Lc", "sigma_c_times_stress_scale": "Sigma_c x stress_scale"}
+
 
 @jax.jit
 def _friction_and_jacobian(problem: FlowCurveProblem, theta, fn, lc_factor):
@@ -64,6 +67,13 @@ class FitResult:
       converged: optimiser converged (Newton decrement and gradient small).
       problem: the FlowCurveProblem (for predictions).
       eta0, a1: metadata used [Pa s], [m].
+      goodness_of_fit: the verdict of :func:`inverse.fit.goodness_of_fit`
+        (chi2, dof, p_value, threshold, verdict "accepted"/"rejected", reasons,
+        message, error_rescaling); empty for a result built by hand.
+      warnings: fitted values at the edge of what the data constrain, or
+        unphysical (also in the JSON and the summary).
+      identifiability["identified"]: per physical parameter "identified",
+        "not identified" or "fixed": what every line of the summary follows.
     """
 
     law_kind: str
@@ -95,6 +105,29 @@ class FitResult:
     source: str = ""
     closure_prior: ClosurePrior | None = None
     chi2_prior: float = 0.0
+    goodness_of_fit: dict = dataclasses.field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def rejected(self) -> bool:
+        """The goodness-of-fit test rejected the fit (the model does not describe the data)."""
+        return self.goodness_of_fit.get("verdict") == "rejected"
+
+    def status(self, name: str) -> str:
+        """"identified", "not identified" or "fixed" for a physical parameter (sigma_c, Lc,
+        mu_inf, exponent, sigma_c_times_stress_scale, a freed closure field); from
+        ``identifiability["identified"]`` (errors decide where that is missing)."""
+        ident = self.identifiability.get("identified", {})
+        if name in ident:
+            return ident[name]
+        return "identified"
+
+    def all_warnings(self, per_stress: "JammingTable | None" = None) -> list[str]:
+        """This fit's warnings and those of a per-stress table."""
+        out = list(self.warnings)
+        if per_stress is not None:
+            out += [f"per-stress table: {w}" for w in getattr(per_stress, "warnings", ())]
+        return out
 
     @property
     def n_prior(self) -> int:
@@ -181,6 +214,8 @@ class FitResult:
             "identifiability": self.identifiability,
             "converged": self.converged,
             "gradient_norm": json_number(self.gradient_norm),
+            "goodness_of_fit": self.goodness_of_fit,
+            "warnings": self.all_warnings(per_stress),
         }
         if self.closure_prior is not None:
             out["closure_prior"] = self.closure_prior.to_dict()
@@ -201,41 +236,80 @@ class FitResult:
         return text
 
     def summary(self) -> str:
-        """A short human-readable table."""
-        def pm(v, e, fmt="{:.4g}"):
+        """A short human-readable table: the verdict, values, identifiability, warnings."""
+        def pm(v, e, status="identified", fmt="{:.4g}"):
+            if status == "not identified":
+                return f"{fmt.format(v)} +- (NOT IDENTIFIED)"
             if e is None or not math.isfinite(e):
-                return f"{fmt.format(v)} +- (not identified)"
+                return f"{fmt.format(v)} +- inf"
             return f"{fmt.format(v)} +- {fmt.format(e)}"
 
         def factor(v, e):
             w = e / v if v > 0 else math.nan
-            return f" (a factor {math.exp(w):.3g} at one sigma)" if math.isfinite(w) and w > 0.2 else ""
+            if not (math.isfinite(w) and w > 0.2):
+                return ""
+            return f" (a factor {math.exp(w):.3g} at one sigma)" if w < 700 else f" (a factor e^{w:.3g} at one sigma)"
 
+        def err(v):
+            return v if v is not None else math.inf
+
+        def val(v):
+            return v if v is not None else math.nan
+
+        gof = self.goodness_of_fit
         lines = [f"closure fit ({self.law_kind} law) of {self.source or 'flow curves'}"]
+        if self.rejected:
+            lines.append(f"  {gof['message']}")
+        sc_status = self.status("sigma_c")
         fixed = " (held fixed)" if self.sigma_c_fixed else ""
-        lines.append(f"  Sigma_c          {pm(self.sigma_c, self.sigma_c_err)} Pa{fixed}"
+        lines.append(f"  Sigma_c          {pm(self.sigma_c, self.sigma_c_err, sc_status)} Pa{fixed}"
                      f"{factor(self.sigma_c, self.sigma_c_err)}")
-        lines.append(f"  Lc = 6pi a1^2 Sc {pm(self.critical_load * 1e9, self.critical_load_err * 1e9)} nN"
+        lines.append(f"  Lc = 6pi a1^2 Sc {pm(self.critical_load * 1e9, self.critical_load_err * 1e9, self.status('Lc'))} nN"
                      f"  (a1 = {self.a1 * 1e6:g} um){factor(self.critical_load, self.critical_load_err)}")
+        m = self.mu_law
         if self.law_kind == "brizmer":
-            m = self.mu_law
-            lines.append(f"  mu_inf           {pm(m['mu_inf'], m['mu_inf_err'] if m['mu_inf_err'] is not None else math.inf)}")
-            lines.append(f"  exponent         {pm(m['exponent'], m['exponent_err'] if m['exponent_err'] is not None else math.inf)}")
+            lines.append(f"  mu_inf           {pm(val(m['mu_inf']), err(m['mu_inf_err']), self.status('mu_inf'))}")
+            lines.append(f"  exponent         {pm(val(m['exponent']), err(m['exponent_err']), self.status('exponent'))}")
         else:
-            m = self.mu_law
-            for f, mu, e in zip(m["fn_N"], m["mu"], m["mu_err"]):
-                lines.append(f"  mu(Fn = {f:.3g} N) {pm(mu, e if e is not None else math.inf)}")
+            knots = self.identifiability.get("identified", {}).get("mu_knots", [None] * len(m["fn_N"]))
+            for f, mu, e, st in zip(m["fn_N"], m["mu"], m["mu_err"], knots):
+                st = st or ("identified" if e is not None else "not identified")
+                lines.append(f"  mu(Fn = {f:.3g} N) {pm(mu, err(e), st)}")
         for k, v in self.closure_err.items():
-            lines.append(f"  {k:<16} {pm(float(getattr(self.closure, k)), v)}")
+            lines.append(f"  {k:<16} {pm(float(getattr(self.closure, k)), v, self.status(k))}")
         if self.closure_prior is not None:
             lines.append(f"  {self.closure_prior.summary()}; its chi2 share {self.chi2_prior:.3g}")
-        lines.append(f"  Sigma_c x stress_scale = {pm(self.sigma_c_times_stress_scale, self.sigma_c_times_stress_scale_err)} Pa (identified)")
+        prod_status = self.status("sigma_c_times_stress_scale")
+        lines.append(f"  Sigma_c x stress_scale = "
+                     f"{pm(self.sigma_c_times_stress_scale, self.sigma_c_times_stress_scale_err, prod_status)} Pa"
+                     + ("" if prod_status == "not identified" else f" ({prod_status})"))
+        resc = gof.get("error_rescaling", {})
+        if self.errors_given:
+            how = "errors given"
+        elif "scatter_sigma_ln_eta" in gof:
+            how = (f"errors estimated: sigma(ln eta) = {gof['scatter_sigma_ln_eta']:.3g} from the scatter along "
+                   "each curve")
+        else:
+            how = f"errors {self.error_model.split(':')[0]}"
         lines.append(f"  chi2 = {self.chi2:.4g} for {self.n_points} points, {self.n_parameters} parameters "
-                     f"(reduced {self.reduced_chi2:.3g}); errors {self.error_model.split(':')[0]}")
-        if self.identifiability.get("singular"):
-            lines.append(f"  NOT IDENTIFIED: {', '.join(self.identifiability['unidentified'])} "
-                         "(J^T W J singular; see identifiability)")
-        if not self.converged:
-            lines.append("  WARNING: the optimiser did not converge")
+                     f"(reduced {self.reduced_chi2:.3g}); {how}")
+        if resc.get("applied"):
+            lines.append(f"  parameter errors RESCALED by sqrt(chi2/dof) = {resc['error_factor']:.3g} "
+                         "(estimated errors); the verdict is judged against the scatter, before rescaling")
+        if gof:
+            lines.append(f"  goodness of fit: {gof['message']}" if not self.rejected else
+                         f"  goodness of fit: REJECTED (p < {gof['threshold']:g}; see goodness_of_fit in the JSON)")
+        not_id = [_DISPLAY.get(k, k) for k, v in self.identifiability.get("identified", {}).items()
+                  if v == "not identified" and k != "mu_knots"]
+        if not self.identifiability.get("identified"):
+            not_id = list(self.identifiability.get("unidentified", ()))
+        knots = self.identifiability.get("identified", {}).get("mu_knots", [])
+        if any(k == "not identified" for k in knots):
+            not_id.append(f"mu at {sum(k == 'not identified' for k in knots)} of {len(knots)} knots")
+        if not_id:
+            coords = ", ".join(self.identifiability.get("unidentified", ()))
+            lines.append(f"  NOT IDENTIFIED: {', '.join(not_id)}"
+                         + (f" (coordinates {coords}; J^T W J singular; see identifiability)" if coords else ""))
+        for w in self.warnings:
+            lines.append(f"  WARNING: {w}")
         return "\n".join(lines)
-

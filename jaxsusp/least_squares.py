@@ -21,6 +21,12 @@ from the curvature at the optimum. This module holds the pieces they share:
 * :func:`posterior`: chi2, dof, reduced chi2 and the Laplace covariance of a
   fit, with the data rows' errors optionally rescaled by their reduced chi2
   (errors estimated from the scatter rather than given).
+* :func:`combination_identified`: whether a linear combination of theta is
+  identified, by the same rule as the names :func:`laplace` reports.
+* Goodness of fit (p-values, scipy imported on first use): :func:`chi2_p_value`
+  (given errors), :func:`variance_ratio_p_value` (errors estimated from an
+  independent scatter estimate), :func:`nested_p_value` (does the model
+  explain more than a simpler one); :data:`P_REJECT` is the default threshold.
 
 Units: whatever the caller's residuals and coordinates carry; residuals are
 dimensionless (misfit over its one-sigma error), so chi2 is too.
@@ -35,23 +41,36 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "P_REJECT",
     "RCOND",
     "Damping",
     "LMResult",
     "Posterior",
+    "chi2_p_value",
+    "combination_identified",
     "damped_step",
     "laplace",
     "laplace_covariance",
     "levenberg_marquardt",
     "limit_step",
+    "nested_p_value",
     "posterior",
     "require_x64",
     "update_damping",
+    "variance_ratio_p_value",
 ]
 
 #: Relative eigenvalue (of the diagonally scaled J^T W J) below which a direction
 #: is reported as not identified.
 RCOND = 1e-9
+
+#: Default goodness-of-fit threshold: a fit whose p-value is below it is rejected
+#: (the model does not describe the data within their errors).
+P_REJECT = 1e-3
+
+#: Component (in the diagonally scaled coordinates) above which a null direction
+#: makes a coordinate, or a combination of coordinates, not identified.
+NULL_COMPONENT = 0.05
 
 
 def require_x64(what: str) -> None:
@@ -268,7 +287,10 @@ def laplace(information, names: Sequence[str], rcond: float = RCOND) -> dict[str
       condition_number (inf if singular); null_directions: list of
       {name: component} (components above 1e-3) of the dropped eigenvectors
       and dead coordinates; unidentified: sorted names with a component above
-      0.05 in a null direction; singular: any null direction.
+      0.05 in a null direction; singular: any null direction;
+      null_vectors: those directions as (p,) arrays in the scaled
+      coordinates, and scale (p,) the scaling s (theta = s theta_scaled), for
+      :func:`combination_identified`.
     """
     cov, w, v, keep, dead = (np.asarray(a) for a in laplace_covariance(jnp.asarray(information, float), rcond))
     null = [v[:, k] for k in np.flatnonzero(~keep)]
@@ -277,8 +299,11 @@ def laplace(information, names: Sequence[str], rcond: float = RCOND) -> dict[str
         e[j] = 1.0
         null.append(e)
     directions = [{n: float(c) for n, c in zip(names, vec) if abs(c) > 1e-3} for vec in null]
-    unidentified = sorted({names[j] for vec in null for j in np.flatnonzero(np.abs(vec) > 0.05)})
+    unidentified = sorted({names[j] for vec in null for j in np.flatnonzero(np.abs(vec) > NULL_COMPONENT)})
+    d = np.diagonal(np.asarray(information, float))
     return dict(
+        null_vectors=[np.asarray(vec) for vec in null],
+        scale=np.where(d > 0, 1.0 / np.sqrt(np.where(d > 0, d, 1.0)), 1.0),
         covariance=cov,
         eigenvalues=w,
         condition_number=float(w.max() / w.min()) if w.min() > 0 else math.inf,
@@ -286,6 +311,76 @@ def laplace(information, names: Sequence[str], rcond: float = RCOND) -> dict[str
         unidentified=unidentified,
         singular=bool(null),
     )
+
+
+def combination_identified(rank: dict[str, Any], c) -> bool:
+    """Whether the linear combination c^T theta (c (p,)) is identified by the fit whose
+    rank analysis is ``rank`` (the dict of :func:`laplace`).
+
+    The rule of :func:`laplace`'s ``unidentified`` names, applied to a
+    direction: in the diagonally scaled coordinates (theta = S theta_s) the
+    combination is u = S c / |S c|, and it is not identified when some null
+    direction v has |u . v| > NULL_COMPONENT. For c a unit vector e_j this is
+    exactly "names[j] is in rank['unidentified']". c = 0 (nothing fitted) is
+    identified.
+    """
+    c = np.asarray(c, float)
+    u = np.asarray(rank["scale"]) * c
+    norm = float(np.linalg.norm(u))
+    if norm == 0.0:
+        return True
+    u = u / norm
+    return not any(abs(float(u @ v)) > NULL_COMPONENT for v in rank["null_vectors"])
+
+
+def chi2_p_value(chi2: float, dof: int) -> float:
+    """P(X >= chi2) for X ~ chi2(dof): the probability of a misfit at least this large
+    if the model were right and the errors the true one-sigma ones (nan if dof <= 0)."""
+    if dof <= 0 or not math.isfinite(chi2):
+        return math.nan if dof <= 0 else 0.0
+    from scipy import stats
+
+    return float(stats.chi2.sf(chi2, dof))
+
+
+def variance_ratio_p_value(chi2: float, dof: int, scatter_dof: float) -> float:
+    """p-value of a fit whose errors are a scatter estimate made independently of the model.
+
+    chi2 is computed with the estimated sigma; under the model, (chi2/dof) is
+    the ratio of two independent variance estimates, F-distributed with
+    (dof, scatter_dof) degrees of freedom: returns P(F >= chi2/dof) (nan if a
+    dof is not positive).
+    """
+    if dof <= 0 or scatter_dof <= 0:
+        return math.nan
+    if not math.isfinite(chi2):
+        return 0.0
+    from scipy import stats
+
+    return float(stats.f.sf(chi2 / dof, dof, scatter_dof))
+
+
+def nested_p_value(chi2_null: float, dof_null: int, chi2: float, dof: int, *, errors_given: bool) -> float:
+    """p-value of "the simpler (null) model explains the data as well as the fitted one".
+
+    The null model is nested in the fitted one with dof_null - dof fewer
+    parameters. With given errors, chi2_null - chi2 ~ chi2(dof_null - dof)
+    under the null; with estimated errors, the F ratio
+    ((chi2_null - chi2)/(dof_null - dof))/(chi2/dof). A large p-value says
+    the data show nothing of what the extra parameters describe (nan when
+    the model has no extra parameter or no dof).
+    """
+    k = dof_null - dof
+    if k <= 0 or dof <= 0 or not (math.isfinite(chi2_null) and math.isfinite(chi2)):
+        return math.nan
+    from scipy import stats
+
+    gain = max(chi2_null - chi2, 0.0)
+    if errors_given:
+        return float(stats.chi2.sf(gain, k))
+    if chi2 <= 0:
+        return 0.0
+    return float(stats.f.sf((gain / k) / (chi2 / dof), k, dof))
 
 
 class Posterior(NamedTuple):

@@ -185,15 +185,21 @@ class RunLock:
 
 def scene_differences(stored: Scene, given: Scene, *, ignore=("strain",)) -> list[str]:
     """Human-readable differences ``"name: A in the file, B given"`` between two scenes
-    (their input fields, ``ignore`` left out); empty if they are equal."""
+    (their inputs, :meth:`Scene.to_dict`, ``ignore`` left out; derived sizes follow
+    the inputs and are not listed); empty if they are equal."""
+    a, b = stored.to_dict(), given.to_dict()
     out = []
-    for field in dataclasses.fields(Scene):
-        name = field.name
-        if name in ignore or not field.init:
+    for name in dict.fromkeys(list(a) + list(b)):
+        if name in ignore:
             continue
-        a, b = getattr(stored, name, None), getattr(given, name, None)
-        if a != b:
-            out.append(f"{name}: {a!r} in the file, {b!r} given")
+        va, vb = a.get(name, "unset"), b.get(name, "unset")
+        if va != vb:
+            out.append(f"{name}: {va!r} in the file, {vb!r} given")
+    if not out and stored.replace(strain=given.strain) != given:
+        for field in dataclasses.fields(Scene):
+            if field.name not in ignore and getattr(stored, field.name) != getattr(given, field.name):
+                out.append(f"{field.name}: {getattr(stored, field.name)!r} in the file, "
+                           f"{getattr(given, field.name)!r} given")
     return out
 
 

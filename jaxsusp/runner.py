@@ -8,7 +8,27 @@ lost), and finishes with block-averaged means and errors.
 
 Resume: a run file holds the full state at its last checkpoint (positions,
 springs, box offset, neighbour list and the CG warm start), so a resumed run
-takes exactly the steps an uninterrupted one takes (tests/test_runner.py).
+takes exactly the steps an uninterrupted one takes (tests/test_runner.py). A
+new file gets a checkpoint at strain 0 with its strain-0 snapshot, so a run
+killed before its first regular checkpoint resumes from the start with the
+snapshots of an uninterrupted run. A resume with another scene is refused
+before the file is touched, naming the differing fields.
+
+Run files (tests/test_misuse.py): one writer at a time (the lock
+``RUN.h5.lock``, :class:`jaxsusp.runfile.RunLock`, taken before anything is
+opened for writing and held to the end); ``overwrite`` writes a temporary file
+next to the old one and renames it over it at its first checkpoint after
+strain 0 (at the latest at the end): the old file is never truncated, and it
+stays as it was if the new run fails or is killed before then.
+
+Faults stop the run with a :class:`SimulationError` before the chunk's row is
+written, so the rows and checkpoint written so far stay readable: non-finite
+states; :class:`NonPhysicalStateError` for overlaps past ``MIN_GAP_OVER_HR``
+(with contacts) or eta outside [0, ``MAX_ETA``]; :class:`StepCollapseError`
+when a chunk does not reach its strain (the runner's own Simulation caps a
+chunk of the automatic step at ``output_every / MIN_MEAN_STRAIN_STEP`` steps),
+or its mean step falls below ``MIN_MEAN_STRAIN_STEP``. The thresholds and their
+margins against the stability suite are documented where they are defined.
 """
 from __future__ import annotations
 
@@ -104,6 +124,26 @@ def _nan_average(n: int) -> "_stats.BlockAverage":
     return _stats.BlockAverage(nan, nan, nan, 0.0, 1, 0, False, n, np.zeros(0), np.zeros(0), np.zeros(0))
 
 
+def _without_contact_means(ts: dict) -> dict:
+    """A row (name -> float) or series (name -> array) with the per-contact means
+    (:data:`jaxsusp.state.PER_CONTACT`: <mu>, plastic and sliding fractions) set to NaN
+    where the interval had no contact at all (contact_number 0: the chunk reports 0
+    there, which is no mean). RunResult.timeseries and the summary use this; the run
+    file stores the rows as the chunk gave them (0 where contact_number is 0), so that
+    its columns stay comparable bit for bit (NaN != NaN)."""
+    none = np.asarray(ts["contact_number"]) == 0.0
+    if not np.any(none):
+        return ts
+    out = dict(ts)
+    for key in PER_CONTACT:
+        if key in out:
+            if np.ndim(out[key]) == 0:
+                out[key] = float("nan")
+            else:
+                out[key] = np.where(none, np.nan, np.asarray(out[key], float))
+    return out
+
+
 def _summarise(ts, steady_from):
     """Block averages over the rows after ``steady_from`` (all rows if fewer than 2).
 
@@ -154,8 +194,9 @@ MIN_GAP_OVER_HR = -0.8
 MAX_ETA = 1e8
 #: Smallest mean strain per step of a chunk under the automatic step before the run is
 #: declared collapsed: at output_every 0.01 a chunk may take 5000 steps. The passing
-#: stability cases take at most ~35 steps per 0.01 (Gamma 1e-3, stress 0.01: 3400
-#: steps per unit strain), 150x below this; a fixed dt (Scene.dt) is never capped.
+#: stability cases take at most 273 steps in one chunk of 0.01 (Gamma 1e-3, its first
+#: chunk; ~40 on average), 18x below this (benchmarks/results/misuse_runs.md); a fixed
+#: dt (Scene.dt) is never capped.
 MIN_MEAN_STRAIN_STEP = 2e-6
 
 
@@ -169,7 +210,7 @@ def _chunk_step_cap(scene, output_every: float):
 
 def _what_to_change(scene) -> str:
     if scene.structure.control == "stress":
-        return "lower phi, a lower imposed stress, or a smaller fixed dt"
+        return "lower phi, a higher imposed stress (a packing jammed at this stress does not flow), or a smaller fixed dt"
     return "lower phi, stress control (the rate of a jammed packing drops instead), or a smaller fixed dt"
 
 
@@ -191,7 +232,10 @@ def _check_chunk(scene, sim, state, new, cs, row, target, out):
             f"{what} viscosity eta = {eta:.4g} {span} (min gap {row['min_gap_over_hr']:.3g} hr): the integration "
             f"blew up or the packing jammed; {_what_to_change(scene)}; {where}")
     covered = abs(reached - start)
-    if abs(target - reached) > 1e-9 * max(1.0, abs(target)):
+    # Short of the target (the loop stopped at its step cap); passing it is fine (stress control
+    # steps in time and ends a little beyond the chunk's strain).
+    shortfall = (target - reached) * (1.0 if target >= start else -1.0)
+    if shortfall > 1e-9 * max(1.0, abs(target)):
         raise StepCollapseError(
             f"jammed / step collapse {span}: {int(cs.steps)} steps covered only {covered:.3g} of the chunk's "
             f"{abs(target - start):.3g} strain (mean step {covered / max(int(cs.steps), 1):.3g} strain; "
@@ -316,7 +360,7 @@ def run(
         if resume:
             res = _runfile.open_for_resume(out)
             rf = res.run
-            old = rf.read_timeseries() if rf.n_rows else {}
+            old = _without_contact_means(rf.read_timeseries()) if rf.n_rows else {}
             for c in COLUMNS:
                 rows[c] = list(old.get(c, []))
             if res.checkpoint is not None:
@@ -377,9 +421,6 @@ def run(
                 )
             row = {"strain": float(new.strain), "time": float(new.time)}
             row.update({key: float(v) for key, v in cs.mean.items()})
-            if row["contact_number"] == 0.0:
-                # No contact in the whole interval: no per-contact mean (the chunk's 0 is not a value).
-                row.update({key: float("nan") for key in PER_CONTACT})
             row.update(
                 steps=int(cs.steps),
                 rejected=int(cs.rejected),
@@ -393,10 +434,10 @@ def run(
             _check_chunk(scene, sim, state, new, cs, row, target, out)
             state = new
             total_steps += int(cs.steps)
-            for c in COLUMNS:
-                rows[c].append(row[c])
+            for c, v in _without_contact_means(row).items():
+                rows[c].append(v)
             if rf is not None:
-                rf.append_row(row)
+                rf.append_row(row)  # as the chunk gave it (see _without_contact_means)
                 last = k + 1 == n_chunks
                 if (k + 1) % snap_every == 0 or last:
                     x = np.asarray(_nb.to_cartesian(state.u, sim.box_length, state.offset))
