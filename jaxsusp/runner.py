@@ -128,9 +128,9 @@ def _without_contact_means(ts: dict) -> dict:
     """A row (name -> float) or series (name -> array) with the per-contact means
     (:data:`jaxsusp.state.PER_CONTACT`: <mu>, plastic and sliding fractions) set to NaN
     where the interval had no contact at all (contact_number 0: the chunk reports 0
-    there, which is no mean). RunResult.timeseries and the summary use this; the run
-    file stores the rows as the chunk gave them (0 where contact_number is 0), so that
-    its columns stay comparable bit for bit (NaN != NaN)."""
+    there, which is no mean). Rows are written to the run file, to RunResult.timeseries
+    and to the summary this way; resume applies it again to files written before it
+    (idempotent)."""
     none = np.asarray(ts["contact_number"]) == 0.0
     if not np.any(none):
         return ts
@@ -434,10 +434,11 @@ def run(
             _check_chunk(scene, sim, state, new, cs, row, target, out)
             state = new
             total_steps += int(cs.steps)
-            for c, v in _without_contact_means(row).items():
-                rows[c].append(v)
+            row = _without_contact_means(row)
+            for c in COLUMNS:
+                rows[c].append(row[c])
             if rf is not None:
-                rf.append_row(row)  # as the chunk gave it (see _without_contact_means)
+                rf.append_row(row)
                 last = k + 1 == n_chunks
                 if (k + 1) % snap_every == 0 or last:
                     x = np.asarray(_nb.to_cartesian(state.u, sim.box_length, state.offset))

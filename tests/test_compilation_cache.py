@@ -147,4 +147,4 @@ def test_second_process_hits_the_cache_and_gives_identical_results(tmp_path):
     assert set(cold) == set(warm) and len(cold["strain"]) == 2
     for key in cold:
         if key != "wall_s":
-            assert np.array_equal(cold[key], warm[key]), key
+            assert np.array_equal(cold[key], warm[key], equal_nan=True), key

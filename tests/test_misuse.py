@@ -367,14 +367,20 @@ def test_summary_skips_intervals_without_contacts():
     assert math.isnan(_runner._summarise(ts, 0.0)["frac_plastic"].mean)
 
 
-def test_mu_mean_without_contacts_is_nan():
-    """Gamma 1e6, constant mu = 1: the first intervals have no contact at all."""
+def test_mu_mean_without_contacts_is_nan(tmp_path):
+    """Gamma 1e6, constant mu = 1: the first intervals have no contact at all; their
+    per-contact means are NaN in the result and in the run file, not zeros."""
+    from jaxsusp.runfile import RunFile
+
     sc = Scene(**dict(BASE, reduced_shear_rate=1e6))  # same structure: the compiled program is reused
-    r = run(sc, strain=0.04, progress=False, steady_from=0.0)
+    r = run(sc, strain=0.04, progress=False, steady_from=0.0, out=tmp_path / "g.h5")
     ts = r.timeseries
     none = ts["contact_number"] == 0
     assert none.any() and (~none).any()
+    with RunFile.open(tmp_path / "g.h5") as f:
+        stored = f.read_timeseries()
     for key in ("mu_mean", "frac_plastic", "sliding_fraction"):
         assert np.all(np.isnan(ts[key][none])) and np.all(np.isfinite(ts[key][~none]))
+        np.testing.assert_array_equal(stored[key], ts[key])
     assert r.summary["mu_mean"].mean == pytest.approx(1.0)
     assert np.all(np.isfinite(ts["eta"]))
