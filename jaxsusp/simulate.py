@@ -44,7 +44,7 @@ SKIN = 0.3
 class Simulation:
     """Pure functions of one scene (static). Build with :func:`make_simulation`.
 
-    scene: the Scene; structure: its Structure (the compilation key);
+    scene: the Scene (its ``structure`` is the compilation key);
     radii: (N,) numpy; box_length: L; params: default Params of the scene.
     init(u) -> SimState: state at zero strain from fractional positions.
     evaluate(state, params) -> Evaluation (jitted).
@@ -62,7 +62,11 @@ class Simulation:
     evaluate: Callable
     advance: Callable
     reallocate: Callable
-    structure: object = None
+
+    @property
+    def structure(self):
+        """The scene's Structure: the key of the compiled functions above."""
+        return self.scene.structure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +117,7 @@ def make_simulation(
     rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if structure.control == "stress" else 1.0
     init = functools.partial(core.init, rate0=rate0)
     return Simulation(scene, core.radii, core.box_length, scene.params(), init, core.evaluate, core.advance,
-                      core.reallocate, structure)
+                      core.reallocate)
 
 
 @functools.lru_cache(maxsize=16)
