@@ -26,7 +26,9 @@ class StepReport(NamedTuple):
 
     steps: time steps taken (1 for a fixed-step scheme); rejected: steps
     solved again; iterations, residual, converged, min_gap_over_hr: of the
-    (last) velocity solve; finite: the new state and its eta are finite.
+    (last) velocity solve; finite: the new state and its eta are finite;
+    total_iterations: the running sum of ``iterations`` (set by advance_to;
+    a step function reports 0).
     """
 
     steps: jax.Array
@@ -36,6 +38,7 @@ class StepReport(NamedTuple):
     converged: jax.Array
     min_gap_over_hr: jax.Array
     finite: jax.Array
+    total_iterations: jax.Array
 
 
 def advance_to(step: Callable, state, p, strain_end, *, direction, max_calls: int, direct_as_flag: bool = False):
@@ -66,13 +69,14 @@ def advance_to(step: Callable, state, p, strain_end, *, direction, max_calls: in
             tot.converged & r.converged,
             jnp.minimum(tot.min_gap_over_hr, r.min_gap_over_hr),
             tot.finite & r.finite,
+            tot.total_iterations + r.iterations,
         )
         return st, k + 1, acc, tot
 
     zi = jnp.zeros((), jnp.int32)
-    start = StepReport(zi, zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
+    start = StepReport(zi, zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool), zi)
     st, _, acc, tot = jax.lax.while_loop(cond, body, (state, zi, Accumulator.zero(), start))
     overflow = (st.nbrs.did_buffer_overflow != 0) | (acc.overflow > 0)
     direct = (acc.direct > 0) if direct_as_flag else acc.direct
     return st, ChunkStats(acc.means(), tot.steps, tot.rejected, tot.iterations, tot.residual, tot.converged,
-                          tot.min_gap_over_hr, overflow, tot.finite, direct.astype(jnp.int32))
+                          tot.min_gap_over_hr, overflow, tot.finite, direct.astype(jnp.int32), tot.total_iterations)

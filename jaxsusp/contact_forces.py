@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from . import contact as _law
 from .hydrodynamics import OMEGA_HAT
 
-__all__ = ["ContactForces", "contact_forces", "particle_forces", "contact_velocity", "contact_stress"]
+__all__ = ["ContactForces", "contact_forces", "project_onto_law", "particle_forces", "contact_velocity", "contact_stress"]
 
 
 class ContactForces(NamedTuple):
@@ -88,6 +88,26 @@ def contact_forces(geom, y, params, friction: bool = True) -> ContactForces:
     y_cut = jnp.where(closed[:, None], y_cut, 0.0)
     mu = jnp.where(closed, law.mu(fn, params.lc), 0.0)
     return ContactForces(fn, ft, y_cut, sliding & closed, closed, delta, mu)
+
+
+def project_onto_law(cf: ContactForces, params, friction: bool = True) -> ContactForces:
+    """Forces cut back onto the contact law: Fn >= 0, |Ft| <= mu(Fn) Fn (eqs 2.9-2.11).
+
+    The implicit step's forces at the end of the step are linearised
+    (Fn + dt kn d(delta)/dt, Ft - dt kt u_t): a contact that opens within the
+    step gets Fn < 0, one that starts to slide |Ft| > mu Fn. Fn is clipped at 0
+    and Ft scaled back along itself to the Coulomb limit of the clipped Fn. The
+    springs ``y`` are left as they are (the next step's contact_forces cuts them
+    back from the new geometry). Differentiable (a where on the scale).
+    """
+    fn = jnp.where(cf.closed, jnp.maximum(cf.fn, 0.0), 0.0)
+    if not friction:
+        return cf._replace(fn=fn)
+    limit = params.friction_law.threshold(fn, params.lc)
+    size = _safe_norm(cf.ft)
+    over = size > limit
+    scale = jnp.where(over, limit / jnp.where(over, size, 1.0), 1.0)
+    return cf._replace(fn=fn, ft=cf.ft * scale[:, None])
 
 
 def particle_forces(geom, cf: ContactForces, n_particles: int):

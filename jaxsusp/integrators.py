@@ -19,7 +19,7 @@ V from the velocity solve (jaxsusp.velocity); docs/numerics.md "Time integration
   until the next boundary; sub-chunks are ~0.01 strain). The reference of the
   fixed-step scheme's error against run time (benchmarks/).
 
-Both take ``commit(state, u, offset, strain, time, y, v, rate, s_guess)``, the
+Both take ``commit(state, u, offset, strain, time, y, v, rate, s_guess, dt_next=None)``, the
 Lees-Edwards fold + neighbour update of jaxsusp.simulate.
 """
 from __future__ import annotations
@@ -44,7 +44,8 @@ def _finite(state, ev, with_springs: bool = True):
 
 def _report(ev, steps, rejected, finite):
     i = ev.info
-    return StepReport(steps, rejected, i["iterations"], i["residual"], i["converged"], i["min_gap_over_hr"], finite)
+    return StepReport(steps, rejected, i["iterations"], i["residual"], i["converged"], i["min_gap_over_hr"], finite,
+                      jnp.zeros((), jnp.int32))
 
 
 def euler_step(*, evaluate, geometry, control, commit, box_length: float, implicit: bool, friction: bool):
@@ -65,9 +66,10 @@ def euler_step(*, evaluate, geometry, control, commit, box_length: float, implic
             dt = jnp.minimum(control.implicit_step(state, p, geom_all), remaining / g)
             # Under stress control the rate found may differ from the estimate:
             # the last step of a chunk may then overshoot strain_end slightly.
-            ev, dt, rejected = control.solve_implicit(evaluate, state, p, dt, geom_all)
+            ev, dt, rejected, dt_next = control.solve_implicit(evaluate, state, p, dt, geom_all)
         else:
             ev = evaluate(state, p, listed=geom_all)
+            dt_next = None
             dt = control.explicit_step(ev, p, geom_all)
             g = jnp.maximum(jnp.abs(ev.gammadot), 1e-12)
             dt = jnp.minimum(dt, remaining / g)
@@ -81,7 +83,7 @@ def euler_step(*, evaluate, geometry, control, commit, box_length: float, implic
         u = state.u + dt * ev.v[:, :3] @ binv.T
         dgamma = ev.gammadot * dt
         new = commit(state, u, state.offset + dgamma, state.strain + dgamma, state.time + dt, y_new, ev.v,
-                     ev.gammadot, ev.s_guess)
+                     ev.gammadot, ev.s_guess, dt_next)
         acc = acc.add(ev, jnp.abs(ev.gammadot) * dt)
         return new, acc, _report(ev, jnp.ones((), jnp.int32), rejected, _finite(new, ev))
 

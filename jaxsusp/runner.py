@@ -94,6 +94,7 @@ def state_to_arrays(state) -> tuple[dict, dict]:
         strain_at_build=np.asarray(state.strain_at_build),
         rate=np.asarray(state.rate),
         s_guess=np.asarray(state.s_guess),
+        dt_next=np.asarray(state.dt_next),
     )
     nbr_arrays, attrs = _nb.to_arrays(state.nbrs)
     arrays.update(nbr_arrays)
@@ -115,6 +116,8 @@ def state_from_arrays(sim, arrays, attrs):
         rate=jnp.asarray(arrays["rate"]),
         # Checkpoints written before the far-field warm start: the fresh state's.
         s_guess=jnp.asarray(arrays["s_guess"]) if "s_guess" in arrays else st.s_guess,
+        # Checkpoints written before the error-controlled step: none proposed.
+        dt_next=jnp.asarray(arrays["dt_next"]) if "dt_next" in arrays else st.dt_next,
     )
 
 

@@ -95,23 +95,31 @@ def make_simulation(
     accept_fraction: float = 0.75,
     max_rejections: int = 6,
     max_steps: int = 2_000_000,
+    preconditioner: str = "block_jacobi",
+    cluster_rounds: int = 2,
+    step_tol: float | None = None,
 ):
     """Build the pure functions of a scene.
 
     Args:
       scene: jaxsusp.Scene. Its :attr:`~jaxsusp.Scene.structure` decides the
         compiled program; scenes of equal structure and settings share it.
-      cg_tol, cg_maxiter, direct_fallback, range_fraction: the velocity solve
-        (jaxsusp.velocity.SolveSettings).
+      cg_tol: relative residual of the velocity solve (CG near field, GMRES
+        with the far field). 1e-4 would be enough at Gamma >= 1 but biases the
+        stick/slip of elastic contacts at Gamma = 0.01 (benchmarks/solver_tolerance.py,
+        docs/numerics.md "The velocity solve"), so the default stays 1e-6.
+        Derivatives through short runs (inverse) use 1e-9.
+      cg_maxiter, direct_fallback, range_fraction, preconditioner,
+        cluster_rounds: the velocity solve (jaxsusp.velocity.SolveSettings).
       dt_safety, max_strain_step, gap_fraction, compression_fraction,
-        compression_force_fraction, accept_fraction, max_rejections, max_steps:
-        the automatic step (jaxsusp.step_control.StepSettings, where each is
+        compression_force_fraction, accept_fraction, max_rejections, max_steps,
+        step_tol: the automatic step (jaxsusp.step_control.StepSettings, where each is
         documented with the measurements behind its default).
     """
-    solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction)
-    step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
-                            compression_force_fraction, accept_fraction, max_rejections, max_steps)
     structure = scene.structure
+    solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds)
+    step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
+                            compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     core = _compiled(structure, solve, step)
     # First-step rate estimate under stress control: Einstein's viscosity.
     rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if structure.control == "stress" else 1.0
@@ -147,7 +155,7 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
         radii=radii, box_length=L, contact=contact, friction=friction, lubrication=lub, gap_cutoff=gap_cut,
         hr=float(structure.hr), stress_control=structure.control == "stress", hydro=hydro, ff=ff, settings=solve)
 
-    def commit(state, u, offset, strain, time, y, v, rate, s_guess):
+    def commit(state, u, offset, strain, time, y, v, rate, s_guess, dt_next=None):
         """Fold the box, update the neighbour list and carry y by pair key."""
         u = jnp.mod(u, 1.0)
         offset, u = jax.lax.cond(jnp.abs(offset) >= 0.5, lambda a: _nb.fold_strain(*a), lambda a: a, (offset, u))
@@ -159,7 +167,8 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
             u=u, offset=offset, strain=strain, time=time, y=y, nbrs=nbrs_new,
             strain_at_build=jnp.where(rebuilt, strain, state.strain_at_build), v_guess=v,
             # Strongly typed: a weak-typed carry would retrace the next call.
-            rate=jax.lax.convert_element_type(rate, state.rate.dtype), s_guess=s_guess)
+            rate=jax.lax.convert_element_type(rate, state.rate.dtype), s_guess=s_guess,
+            dt_next=state.dt_next if dt_next is None else jax.lax.convert_element_type(dt_next, state.dt_next.dtype))
 
     stress_control = structure.control == "stress"
 
@@ -193,7 +202,10 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
             u=u, offset=jnp.zeros(()), strain=jnp.zeros(()), time=jnp.zeros(()), y=jnp.zeros((p_cap, 3)),
             nbrs=nbrs, strain_at_build=jnp.zeros(()), v_guess=jnp.zeros((n, 6)), rate=jnp.asarray(rate0, float),
             # Far field: the isolated-sphere stresslets, the dilute solution.
-            s_guess=rate0 * ff.einstein if ff is not None else jnp.zeros((0, 3, 3)))
+            s_guess=rate0 * ff.einstein if ff is not None else jnp.zeros((0, 3, 3)),
+            # Strongly typed (a weak-typed carry retraces advance), and not staged from a
+            # host scalar (that program would duplicate the weak one of ``rate``).
+            dt_next=jnp.inf * jnp.ones(()))
 
     def reallocate(state, growth: float = 1.5):
         """A neighbour buffer at least ``growth`` times the old one (jaxsusp.neighbours.grow)."""

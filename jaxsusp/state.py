@@ -62,6 +62,8 @@ class SimState:
     rate: () shear rate of the last step (the next implicit step's bound uses it).
     s_guess: (N, 3, 3) FCM stresslets of the last far-field solve (warm start
        of its GMRES); (0, 3, 3) in scenes without the far field.
+    dt_next: () the next implicit step proposed by the error control
+       (time units T; inf where there is none: other step rules, first step).
     """
 
     u: jax.Array
@@ -74,11 +76,13 @@ class SimState:
     v_guess: jax.Array
     rate: jax.Array
     s_guess: jax.Array
+    dt_next: jax.Array
 
 
 jax.tree_util.register_dataclass(
     SimState,
-    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "rate", "s_guess"],
+    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "rate", "s_guess",
+                 "dt_next"],
     meta_fields=[],
 )
 
@@ -138,7 +142,9 @@ class ChunkStats(NamedTuple):
     """Strain-weighted averages and extremes over one advance() call.
 
     rejected: implicit steps solved again with a shorter step (adaptive: the
-    controller's rejections); direct_solves: velocity solves that fell back to
+    controller's rejections); max_iterations, total_iterations: the largest
+    and the summed iteration count of the accepted steps' velocity solves
+    (mean per step = total_iterations / steps); direct_solves: velocity solves that fell back to
     dense Cholesky (adaptive: 1 if any did); overflow: neighbour list or pairs
     in range beyond capacity (reallocate and redo the chunk).
     """
@@ -153,3 +159,4 @@ class ChunkStats(NamedTuple):
     overflow: jax.Array
     finite: jax.Array
     direct_solves: jax.Array
+    total_iterations: jax.Array

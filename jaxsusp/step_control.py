@@ -55,6 +55,13 @@ class StepSettings:
       without the bound, eta unchanged within its noise); 0.2 gives 1055.
     accept_fraction, max_rejections: implicit step rejection (see the module).
     max_steps: cap on steps per advance() call (reported, never silent).
+    step_tol: None (the bounds above), or the error-controlled implicit step:
+      the local error of the step in the stress, relative to the shear stress
+      and per unit strain (Evaluation.info["step_error"]), is held at step_tol;
+      a step whose error exceeds ``error_reject_factor`` step_tol is solved
+      again shorter. It replaces the compression bound; the strain, gap and
+      wall bounds and the gap rejection stay. Each next step is
+      dt (0.9 step_tol / error), within [``min_factor``, ``max_factor``] of the last.
     """
 
     dt_safety: float = 0.3
@@ -65,6 +72,10 @@ class StepSettings:
     accept_fraction: float = 0.75
     max_rejections: int = 6
     max_steps: int = 2_000_000
+    step_tol: float | None = None
+    error_reject_factor: float = 2.0
+    min_factor: float = 0.2
+    max_factor: float = 2.0
 
 
 class StepControl(NamedTuple):
@@ -77,7 +88,8 @@ class StepControl(NamedTuple):
     implicit_step(state, p, geom_all) -> () step of the implicit scheme, from
       the previous step's velocities and rate;
     solve_implicit(evaluate, state, p, dt, geom_all) -> (Evaluation, dt,
-      rejections): the implicit solve with step rejection.
+      rejections, dt_next): the implicit solve with step rejection, and the
+      step the error control proposes next (inf without it).
     """
 
     gap_bound: Callable
@@ -146,6 +158,8 @@ def make_step_control(settings: StepSettings, *, fixed_dt, contact: bool, fricti
         if fixed_dt is not None:
             return fixed(g)
         dt = jnp.minimum(s.max_strain_step / jnp.maximum(jnp.abs(g), 1e-12), gap_bound(geom, state.v_guess, g, p))
+        if s.step_tol is not None:
+            return jnp.minimum(dt, state.dt_next)
         if contact and s.compression_fraction is not None:
             delta = p.hr - geom.gap
             closed = geom.mask & (delta > 0)
@@ -164,10 +178,16 @@ def make_step_control(settings: StepSettings, *, fixed_dt, contact: bool, fricti
     def solve_implicit(evaluate, state, p, dt, geom_all):
         """The implicit solve, rejected while its velocities close a pair by more than
         accept_fraction of its room (a contact network forming or releasing, very
-        weak walls at large Gamma): then shrunk and solved again."""
+        weak walls at large Gamma) or, with step_tol, while its error estimate exceeds
+        error_reject_factor step_tol: then shrunk and solved again."""
+        inf = jnp.asarray(jnp.inf)
         if fixed_dt is not None:
-            return evaluate(state, p, dt, geom_all), dt, jnp.zeros((), jnp.int32)
+            return evaluate(state, p, dt, geom_all), dt, jnp.zeros((), jnp.int32), inf
         factor = s.accept_fraction / s.gap_fraction
+        controlled = s.step_tol is not None and contact
+
+        def error_ratio(ev):
+            return ev.info["step_error"] / s.step_tol if controlled else jnp.zeros(())
 
         def cond(c):
             _, _, k, ok = c
@@ -176,12 +196,26 @@ def make_step_control(settings: StepSettings, *, fixed_dt, contact: bool, fricti
         def body(c):
             ev, dt_, k, _ = c
             # gap_bound(ev) is the step that uses gap_fraction of the room at ev's velocities.
-            dt_ = jnp.where(k == 0, dt_, jnp.minimum(gap_bound(geom_all, ev.v, ev.gammadot, p), 0.5 * dt_))
+            shrunk = jnp.minimum(gap_bound(geom_all, ev.v, ev.gammadot, p), 0.5 * dt_)
+            if controlled:
+                gap_ok = dt_ <= factor * gap_bound(geom_all, ev.v, ev.gammadot, p)
+                by_error = dt_ * jnp.maximum(s.min_factor, 0.9 / jnp.maximum(error_ratio(ev), 1e-300))
+                shrunk = jnp.where(gap_ok, by_error, jnp.minimum(shrunk, by_error))
+            dt_ = jnp.where(k == 0, dt_, shrunk)
             ev = evaluate(state, p, dt_, geom_all)
-            return ev, dt_, k + 1, dt_ <= factor * gap_bound(geom_all, ev.v, ev.gammadot, p)
+            ok = dt_ <= factor * gap_bound(geom_all, ev.v, ev.gammadot, p)
+            if controlled:
+                ok = ok & (error_ratio(ev) <= s.error_reject_factor)
+            return ev, dt_, k + 1, ok
 
         blank = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(lambda: evaluate(state, p, dt, geom_all)))
         ev, dt, k, _ = jax.lax.while_loop(cond, body, (blank, dt, jnp.zeros((), jnp.int32), jnp.zeros((), bool)))
-        return ev, dt, k - 1
+        if controlled:
+            ratio = error_ratio(ev)
+            grow = jnp.clip(0.9 / jnp.maximum(ratio, 1e-300), s.min_factor, s.max_factor)
+            dt_next = jnp.where(ratio > 0, dt * grow, dt * s.max_factor)
+        else:
+            dt_next = inf
+        return ev, dt, k - 1, dt_next
 
     return StepControl(gap_bound, explicit_step, implicit_step, solve_implicit)

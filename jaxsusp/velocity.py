@@ -30,6 +30,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import clusters as _clusters
 from . import contact_forces as _cf
 from . import hydrodynamics as _hyd
 from . import neighbours as _nb
@@ -45,7 +46,8 @@ __all__ = ["SolveSettings", "FlowSolution", "FlowSolver", "near_field_solver", "
 class SolveSettings:
     """Settings of the velocity solve (static).
 
-    cg_tol, cg_maxiter: CG (near field) or GMRES (far field) tolerance and cap.
+    cg_tol, cg_maxiter: CG (near field) or GMRES (far field) relative residual
+      and cap (jaxsusp.simulate.make_simulation documents the default).
     direct_fallback: where CG does not converge within cg_maxiter (a stiff,
       jammed contact network), solve the same system by dense Cholesky
       (N <= 500, near field only; counted in ChunkStats.direct_solves).
@@ -53,12 +55,25 @@ class SolveSettings:
       asperity range) as a fraction of the neighbour list's pair slots (about
       0.2 are in range at phi = 0.45); more is reported as overflow and the
       caller reallocates (jaxsusp.neighbours.advance_until).
+    preconditioner: of the near-field CG, "block_jacobi" (each particle's
+      6 x 6 block) or "cluster" (exact blocks of clusters of up to
+      2**cluster_rounds strongly coupled particles, jaxsusp.clusters). The far
+      field's inner near-field solve always uses block Jacobi.
     """
 
     cg_tol: float = 1e-6
     cg_maxiter: int = 400
     direct_fallback: bool = True
     range_fraction: float = 0.4
+    preconditioner: str = "block_jacobi"
+    cluster_rounds: int = 2
+
+    def __post_init__(self):
+        if self.preconditioner not in ("block_jacobi", "cluster"):
+            raise ValueError(f"SolveSettings: preconditioner = {self.preconditioner!r} is not one of "
+                             "'block_jacobi', 'cluster'")
+        if not (isinstance(self.cluster_rounds, int) and 1 <= self.cluster_rounds <= 4):
+            raise ValueError(f"SolveSettings: cluster_rounds = {self.cluster_rounds!r} must be an integer in 1..4")
 
 
 class FlowSolution(NamedTuple):
@@ -247,7 +262,11 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             k = None
             op = nf
             affine = jnp.zeros((n, 6))
-        precond = _solve.block_jacobi(hydro.diagonal_blocks(op))
+        diag = hydro.diagonal_blocks(op)
+        if settings.preconditioner == "cluster" and ff is None and op is not None:
+            precond = _clusters.cluster_block_jacobi(diag, op.i, op.j, op.fu, rounds=settings.cluster_rounds)
+        else:
+            precond = _solve.block_jacobi(diag)
         f_shear = hydro.shear_forcing(nf)
 
         def effective(cf_, v, g):
@@ -259,6 +278,42 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             if has_friction:
                 ft = ft - dt * k.kt[:, None] * _cf.contact_velocity(geom, v, g)
             return cf_._replace(fn=fn, ft=ft)
+
+        def step_error(v, g, eta):
+            """Local error of the implicit (backward Euler) step in the stress, relative to
+            the shear stress and per unit strain (docs/numerics.md "Error-controlled step").
+
+            Backward Euler's local error in a state variable q is (dt/2)|q'(end) - q'(start)|
+            to leading order; the stress is carried by the contact forces, whose rates
+            are kn d(delta)/dt and -kt u_t. q'(start) comes from the previous step's
+            velocities (state.v_guess, state.rate) on the current geometry. The bound
+            sum_c |r_c| (dt/2) |dF_c'| / V is divided by |eta gammadot| and by the strain
+            of the step |gammadot| dt: O(dt) for a first-order scheme. 0 before the
+            first step (no previous velocities).
+            """
+            # Stiff springs relax within the step (time m k): backward Euler damps their
+            # error by 1 / (1 + dt k m) (Shampine's filter of the estimate, per contact,
+            # with the pair's free-sphere mobility reduced by squeeze lubrication).
+            m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
+            if lub:
+                a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
+                m_n = 1.0 / (6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * hr) + 1.0 / m_free)
+            else:
+                m_n = m_free
+            d_vn = _cf.normal_velocity(geom, v, g) - _cf.normal_velocity(geom, state.v_guess, state.rate)
+            # Force error on i of each contact (dt/2 times the filtered change of its rate).
+            d_f = -(k.kn * d_vn / (1.0 + dt * k.kn * m_n))[:, None] * geom.n
+            if has_friction:
+                m_t = m_free + 1 / (8 * jnp.pi * geom.a_i) + 1 / (8 * jnp.pi * geom.a_j)
+                d_ut = _cf.contact_velocity(geom, v, g) - _cf.contact_velocity(geom, state.v_guess, state.rate)
+                d_f = d_f - (k.kt / (1.0 + dt * k.kt * m_t))[:, None] * d_ut
+            d_f = jnp.where(cf.closed[:, None], 0.5 * dt * d_f, 0.0)
+            d_sigma = jnp.einsum("pa,pb->ab", geom.r, d_f) / volume
+            err = jnp.sqrt(jnp.sum((0.5 * (d_sigma + d_sigma.T)) ** 2))
+            strain = jnp.abs(g) * dt
+            scale = jnp.abs(eta * g) * strain
+            have_previous = jnp.any(state.v_guess != 0)
+            return jnp.where(have_previous & (scale > 0), err / jnp.where(scale > 0, scale, 1.0), 0.0)
 
         def contact_shear(v, g, with_forces):
             cf_ = cf if with_forces else cf._replace(fn=jnp.zeros_like(cf.fn), ft=jnp.zeros_like(cf.ft))
@@ -280,7 +335,12 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
 
         cf_eff = effective(cf, v, gammadot) if has_contact else None
         f_c_eff = _cf.particle_forces(geom, cf_eff, n) if has_contact else f_c
-        obs = _obs.stress_observables(geom, cf, cf_eff, s_h, gammadot, p, volume=volume, n_particles=n)
+        # What is written obeys the law: the linearised end-of-step forces cut
+        # back onto Fn >= 0 and |Ft| <= mu(Fn) Fn (the balance above used them as
+        # solved; they differ only where a contact opens or starts to slide
+        # within the step, by O(dt^2) of the linearisation).
+        cf_end = _cf.project_onto_law(cf_eff, p, friction=has_friction) if implicit else cf_eff
+        obs = _obs.stress_observables(geom, cf, cf_end, s_h, gammadot, p, volume=volume, n_particles=n)
         # Force/torque balance F_h + F_c of the solved velocities, relative to the
         # force scale of the problem (drag, shear forcing, contacts): F_h alone is
         # ~0 without contacts.
@@ -291,12 +351,13 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
         n_c = jnp.sum(cf.closed) if has_contact else jnp.zeros((), jnp.int32)
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap,
-                    n_contacts=n_c, range_overflow=range_overflow)
+                    n_contacts=n_c, range_overflow=range_overflow,
+                    step_error=step_error(v, gammadot, obs["eta"]) if implicit else jnp.zeros(()))
         direct = [s.direct for s in sols] if use_direct else []
         info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct) if direct else jnp.zeros((), jnp.int32)
         if ff is not None:  # the coupled residual is the balance (velocity form)
             info["balance"] = resid
             info["fft_round_trips"] = solver.fft_round_trips([s.info for s in sols])
-        return Evaluation(v, gammadot, cf_eff, geom, slots, obs, info, s_guess)
+        return Evaluation(v, gammadot, cf_end, geom, slots, obs, info, s_guess)
 
     return evaluate, geometry
