@@ -76,3 +76,39 @@ def block(tree):
     import jax
 
     return jax.block_until_ready(tree)
+
+
+def implicit_step_parts(scene, sim, settings):
+    """The near-field pieces of a scene's implicit step with the solve settings exposed
+    (the wiring of jaxsusp.simulate for lubrication + friction + contacts, rate control).
+
+    Returns (hydro, evaluate, geometry, control): the near-field model,
+    jaxsusp.velocity.make_evaluate's pair and the default step control.
+    """
+    import jax.numpy as jnp
+
+    from jaxsusp import hydrodynamics as _hyd
+    from jaxsusp import step_control as _sc
+    from jaxsusp import velocity as _vel
+
+    radii = jnp.asarray(sim.radii)
+    gc = float(scene.structure.lubrication_cutoff)
+    hydro = _hyd.near_field_model(radii, lubrication=True, gap_cutoff=gc)
+    evaluate, geometry = _vel.make_evaluate(
+        radii=radii, box_length=sim.box_length, contact=True, friction=True, lubrication=True, gap_cutoff=gc,
+        hr=float(scene.hr), stress_control=False, hydro=hydro, ff=None, settings=settings)
+    control = _sc.make_step_control(_sc.StepSettings(), fixed_dt=None, contact=True, friction=True, lubrication=True)
+    return hydro, evaluate, geometry, control
+
+
+def implicit_step_evaluation(scene, sim, settings):
+    """jit((state, params) -> Evaluation of the automatic implicit step) with these solve settings."""
+    import jax
+
+    _, evaluate, geometry, control = implicit_step_parts(scene, sim, settings)
+
+    def ev(state, p):
+        geom = geometry(state)
+        return evaluate(state, p, control.implicit_step(state, p, geom), geom)
+
+    return jax.jit(ev)

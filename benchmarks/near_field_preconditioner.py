@@ -33,7 +33,7 @@ import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.csgraph as csg  # noqa: E402
 import scipy.sparse.linalg as spla  # noqa: E402
 
-from _common import write  # noqa: E402
+from _common import implicit_step_evaluation, write  # noqa: E402
 from jaxsusp import contact_forces as _cf  # noqa: E402
 from jaxsusp import hydrodynamics as _hyd  # noqa: E402
 from jaxsusp import neighbours as _nb  # noqa: E402
@@ -251,30 +251,18 @@ def study(d):
 def jax_solves(scene, sim, st):
     """ms per evaluation of the implicit step and its iterations, per preconditioner and tolerance."""
     p = sim.params
-    radii = jnp.asarray(sim.radii)
-    gc = float(scene.structure.lubrication_cutoff)
-    hydro = _hyd.near_field_model(radii, lubrication=True, gap_cutoff=gc)
-    control = _sc.make_step_control(_sc.StepSettings(), fixed_dt=None, contact=True, friction=True, lubrication=True)
     rows, ref = [], None
     for tol in (1e-9, 1e-6, 1e-4):
         for pre, rounds in (("block_jacobi", 1), ("cluster", 1), ("cluster", 2)):
             settings = _vel.SolveSettings(cg_tol=tol, cg_maxiter=2000, direct_fallback=False, preconditioner=pre,
                                           cluster_rounds=rounds)
-            evaluate, geometry = _vel.make_evaluate(
-                radii=radii, box_length=sim.box_length, contact=True, friction=True, lubrication=True,
-                gap_cutoff=gc, hr=float(p.hr), stress_control=False, hydro=hydro, ff=None, settings=settings)
-
-            def ev(s, evaluate=evaluate, geometry=geometry):
-                geom = geometry(s)
-                return evaluate(s, p, control.implicit_step(s, p, geom), geom)
-
-            f = jax.jit(ev)
-            e = f(st)
+            f = implicit_step_evaluation(scene, sim, settings)
+            e = f(st, p)
             jax.block_until_ready(e.v)
             best = math.inf
             for _ in range(10):
                 t = time.perf_counter()
-                e = f(st)
+                e = f(st, p)
                 jax.block_until_ready(e.v)
                 best = min(best, time.perf_counter() - t)
             if ref is None:

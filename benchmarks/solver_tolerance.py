@@ -29,9 +29,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _common import write  # noqa: E402
-from jaxsusp import hydrodynamics as _hyd  # noqa: E402
-from jaxsusp import step_control as _sc  # noqa: E402
+from _common import implicit_step_evaluation, write  # noqa: E402
 from jaxsusp import velocity as _vel  # noqa: E402
 from jaxsusp.neighbours import advance_until  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
@@ -40,22 +38,9 @@ from jaxsusp.simulate import make_simulation  # noqa: E402
 
 
 def step_evaluator(scene, sim, tol, preconditioner):
-    """jit(state -> Evaluation of the implicit step) at one tolerance (the wiring of
-    jaxsusp.simulate, with the solve settings exposed)."""
-    radii = jnp.asarray(sim.radii)
-    gc = float(scene.structure.lubrication_cutoff)
+    """jit(state, params -> Evaluation of the implicit step) at one tolerance."""
     settings = _vel.SolveSettings(cg_tol=tol, cg_maxiter=2000, direct_fallback=False, preconditioner=preconditioner)
-    hydro = _hyd.near_field_model(radii, lubrication=True, gap_cutoff=gc)
-    evaluate, geometry = _vel.make_evaluate(
-        radii=radii, box_length=sim.box_length, contact=True, friction=True, lubrication=True, gap_cutoff=gc,
-        hr=float(scene.hr), stress_control=False, hydro=hydro, ff=None, settings=settings)
-    control = _sc.make_step_control(_sc.StepSettings(), fixed_dt=None, contact=True, friction=True, lubrication=True)
-
-    def ev(state, p):
-        geom = geometry(state)
-        return evaluate(state, p, control.implicit_step(state, p, geom), geom)
-
-    return jax.jit(ev)
+    return implicit_step_evaluation(scene, sim, settings)
 
 
 def main():

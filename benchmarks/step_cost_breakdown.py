@@ -20,12 +20,10 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-from _common import write  # noqa: E402
+from _common import implicit_step_parts, write  # noqa: E402
 from jaxsusp import contact_forces as _cf  # noqa: E402
-from jaxsusp import hydrodynamics as _hyd  # noqa: E402
 from jaxsusp import neighbours as _nb  # noqa: E402
 from jaxsusp import solve as _solve  # noqa: E402
-from jaxsusp import step_control as _sc  # noqa: E402
 from jaxsusp import velocity as _vel  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
@@ -53,13 +51,7 @@ def main():
     sim = make_simulation(scene)
     _, st, _ = _nb.advance_until(sim, sim.init(x / scene.box_length), sim.params, args.strain)
     p, n = sim.params, args.n
-    radii = jnp.asarray(sim.radii)
-    gc = float(scene.structure.lubrication_cutoff)
-    hydro = _hyd.near_field_model(radii, lubrication=True, gap_cutoff=gc)
-    evaluate, geometry = _vel.make_evaluate(
-        radii=radii, box_length=sim.box_length, contact=True, friction=True, lubrication=True, gap_cutoff=gc,
-        hr=float(p.hr), stress_control=False, hydro=hydro, ff=None, settings=_vel.SolveSettings())
-    control = _sc.make_step_control(_sc.StepSettings(), fixed_dt=None, contact=True, friction=True, lubrication=True)
+    hydro, evaluate, geometry, control = implicit_step_parts(scene, sim, _vel.SolveSettings())
     k_slots = max(int(math.ceil(0.4 * st.y.shape[0])), 8)
     geom_all = geometry(st)
     geom, slots, _ = _nb.pairs_in_range(geom_all, k_slots)

@@ -26,9 +26,7 @@ class StepReport(NamedTuple):
 
     steps: time steps taken (1 for a fixed-step scheme); rejected: steps
     solved again; iterations, residual, converged, min_gap_over_hr: of the
-    (last) velocity solve; finite: the new state and its eta are finite;
-    total_iterations: the running sum of ``iterations`` (set by advance_to;
-    a step function reports 0).
+    (last) velocity solve; finite: the new state and its eta are finite.
     """
 
     steps: jax.Array
@@ -38,7 +36,6 @@ class StepReport(NamedTuple):
     converged: jax.Array
     min_gap_over_hr: jax.Array
     finite: jax.Array
-    total_iterations: jax.Array
 
 
 def advance_to(step: Callable, state, p, strain_end, *, direction, max_calls: int, direct_as_flag: bool = False):
@@ -59,7 +56,7 @@ def advance_to(step: Callable, state, p, strain_end, *, direction, max_calls: in
         return (direction * (strain_end - st.strain) > 1e-12) & (k < max_calls)
 
     def body(c):
-        st, k, acc, tot = c
+        st, k, acc, tot, iterations = c
         st, acc, r = step(st, p, strain_end, acc)
         tot = StepReport(
             tot.steps + r.steps,
@@ -69,14 +66,13 @@ def advance_to(step: Callable, state, p, strain_end, *, direction, max_calls: in
             tot.converged & r.converged,
             jnp.minimum(tot.min_gap_over_hr, r.min_gap_over_hr),
             tot.finite & r.finite,
-            tot.total_iterations + r.iterations,
         )
-        return st, k + 1, acc, tot
+        return st, k + 1, acc, tot, iterations + r.iterations
 
     zi = jnp.zeros((), jnp.int32)
-    start = StepReport(zi, zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool), zi)
-    st, _, acc, tot = jax.lax.while_loop(cond, body, (state, zi, Accumulator.zero(), start))
+    start = StepReport(zi, zi, zi, jnp.zeros(()), jnp.ones((), bool), jnp.asarray(jnp.inf), jnp.ones((), bool))
+    st, _, acc, tot, iterations = jax.lax.while_loop(cond, body, (state, zi, Accumulator.zero(), start, zi))
     overflow = (st.nbrs.did_buffer_overflow != 0) | (acc.overflow > 0)
     direct = (acc.direct > 0) if direct_as_flag else acc.direct
     return st, ChunkStats(acc.means(), tot.steps, tot.rejected, tot.iterations, tot.residual, tot.converged,
-                          tot.min_gap_over_hr, overflow, tot.finite, direct.astype(jnp.int32), tot.total_iterations)
+                          tot.min_gap_over_hr, overflow, tot.finite, direct.astype(jnp.int32), iterations)

@@ -24,7 +24,8 @@ import jax.numpy as jnp
 from . import contact as _law
 from .hydrodynamics import OMEGA_HAT
 
-__all__ = ["ContactForces", "contact_forces", "project_onto_law", "particle_forces", "contact_velocity", "contact_stress"]
+__all__ = ["ContactForces", "contact_forces", "project_onto_law", "pair_mobilities", "particle_forces",
+           "contact_velocity", "contact_stress"]
 
 
 class ContactForces(NamedTuple):
@@ -108,6 +109,20 @@ def project_onto_law(cf: ContactForces, params, friction: bool = True) -> Contac
     over = size > limit
     scale = jnp.where(over, limit / jnp.where(over, size, 1.0), 1.0)
     return cf._replace(fn=fn, ft=cf.ft * scale[:, None])
+
+
+def pair_mobilities(geom, hr, lubrication: bool):
+    """Relative mobilities (m_n, m_t) of each pair, (P,) each: the free spheres' sum,
+    the normal one reduced by the squeeze resistance 6 pi a_red^2 / max(gap, 0.2 hr).
+    A contact spring k relaxes in the time 1 / (k m); kn m_n and kt m_t bound the
+    stiff eigenvalues of M K (free-sphere mobilities bound those with lubrication
+    from above)."""
+    a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
+    r_sq = 6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * hr) if lubrication else 0.0
+    m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
+    m_n = 1.0 / (r_sq + 1.0 / m_free)
+    m_t = m_free + 1 / (8 * jnp.pi * geom.a_i) + 1 / (8 * jnp.pi * geom.a_j)
+    return m_n, m_t
 
 
 def particle_forces(geom, cf: ContactForces, n_particles: int):

@@ -44,8 +44,7 @@ def _finite(state, ev, with_springs: bool = True):
 
 def _report(ev, steps, rejected, finite):
     i = ev.info
-    return StepReport(steps, rejected, i["iterations"], i["residual"], i["converged"], i["min_gap_over_hr"], finite,
-                      jnp.zeros((), jnp.int32))
+    return StepReport(steps, rejected, i["iterations"], i["residual"], i["converged"], i["min_gap_over_hr"], finite)
 
 
 def euler_step(*, evaluate, geometry, control, commit, box_length: float, implicit: bool, friction: bool):

@@ -153,7 +153,8 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
             hydro = ff.near_field
     evaluate, geometry = _vel.make_evaluate(
         radii=radii, box_length=L, contact=contact, friction=friction, lubrication=lub, gap_cutoff=gap_cut,
-        hr=float(structure.hr), stress_control=structure.control == "stress", hydro=hydro, ff=ff, settings=solve)
+        hr=float(structure.hr), stress_control=structure.control == "stress", hydro=hydro, ff=ff, settings=solve,
+        estimate_step_error=step.step_tol is not None)
 
     def commit(state, u, offset, strain, time, y, v, rate, s_guess, dt_next=None):
         """Fold the box, update the neighbour list and carry y by pair key."""

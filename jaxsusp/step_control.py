@@ -135,16 +135,11 @@ def make_step_control(settings: StepSettings, *, fixed_dt, contact: bool, fricti
         if contact:
             closed = cf.closed
             kn = _law.normal_stiffness(jnp.where(closed, cf.delta, 0.0), p.lc, p.delta_c, p.hr, p.nu)
-            a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
-            r_sq = 6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * p.hr) if lubrication else 0.0
-            # Free-sphere mobilities bound those with lubrication from above, so
             # kn m and kt m bound the stiff eigenvalues of M K (Euler: dt < 2/lambda).
-            m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
-            m_n = 1.0 / (r_sq + 1.0 / m_free)
+            m_n, m_t = _cf.pair_mobilities(geom, p.hr, lubrication)
             lam = jnp.max(jnp.where(closed, kn * m_n, 0.0))
             if friction:
                 kt = _law.tangential_stiffness(cf.fn, jnp.where(closed, cf.delta, 0.0))
-                m_t = m_free + 1 / (8 * jnp.pi * geom.a_i) + 1 / (8 * jnp.pi * geom.a_j)
                 lam = jnp.maximum(lam, jnp.max(jnp.where(closed, kt * m_t, 0.0)))
             dt = jnp.minimum(dt, s.dt_safety / jnp.maximum(lam, 1e-300))
         return dt
@@ -196,9 +191,10 @@ def make_step_control(settings: StepSettings, *, fixed_dt, contact: bool, fricti
         def body(c):
             ev, dt_, k, _ = c
             # gap_bound(ev) is the step that uses gap_fraction of the room at ev's velocities.
-            shrunk = jnp.minimum(gap_bound(geom_all, ev.v, ev.gammadot, p), 0.5 * dt_)
+            bound = gap_bound(geom_all, ev.v, ev.gammadot, p)
+            shrunk = jnp.minimum(bound, 0.5 * dt_)
             if controlled:
-                gap_ok = dt_ <= factor * gap_bound(geom_all, ev.v, ev.gammadot, p)
+                gap_ok = dt_ <= factor * bound
                 by_error = dt_ * jnp.maximum(s.min_factor, 0.9 / jnp.maximum(error_ratio(ev), 1e-300))
                 shrunk = jnp.where(gap_ok, by_error, jnp.minimum(shrunk, by_error))
             dt_ = jnp.where(k == 0, dt_, shrunk)

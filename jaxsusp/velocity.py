@@ -203,7 +203,8 @@ def _solve_info(solutions):
 
 
 def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lubrication: bool, gap_cutoff: float,
-                  hr: float, stress_control: bool, hydro, ff, settings: SolveSettings):
+                  hr: float, stress_control: bool, hydro, ff, settings: SolveSettings,
+                  estimate_step_error: bool = False):
     """Build (evaluate, geometry) of one scene.
 
     evaluate(state, p, dt=None, listed=None) -> Evaluation: one velocity solve;
@@ -217,6 +218,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         lubrication).
       hydro: the near-field model (with the far field: lubrication minus FCM's
         own pair); ff: the far-field model or None.
+      estimate_step_error: trace the implicit step's error estimate
+        (info["step_error"], for StepSettings.step_tol); 0 otherwise.
     """
     n, L, volume = radii.shape[0], float(box_length), float(box_length) ** 3
     has_contact, has_friction, lub = contact, friction and contact, lubrication
@@ -286,25 +289,18 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             Backward Euler's local error in a state variable q is (dt/2)|q'(end) - q'(start)|
             to leading order; the stress is carried by the contact forces, whose rates
             are kn d(delta)/dt and -kt u_t. q'(start) comes from the previous step's
-            velocities (state.v_guess, state.rate) on the current geometry. The bound
-            sum_c |r_c| (dt/2) |dF_c'| / V is divided by |eta gammadot| and by the strain
-            of the step |gammadot| dt: O(dt) for a first-order scheme. 0 before the
-            first step (no previous velocities).
+            velocities (state.v_guess, state.rate) on the current geometry. The
+            Frobenius norm of the symmetric stress error sum_c r_c (dt/2) dF_c' / V is
+            divided by |eta gammadot| and by the strain of the step |gammadot| dt: O(dt)
+            for a first-order scheme. 0 before the first step (no previous velocities).
             """
-            # Stiff springs relax within the step (time m k): backward Euler damps their
-            # error by 1 / (1 + dt k m) (Shampine's filter of the estimate, per contact,
-            # with the pair's free-sphere mobility reduced by squeeze lubrication).
-            m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
-            if lub:
-                a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
-                m_n = 1.0 / (6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * hr) + 1.0 / m_free)
-            else:
-                m_n = m_free
+            # Stiff springs relax within the step (time 1 / (k m)): backward Euler damps
+            # their error by 1 / (1 + dt k m) (Shampine's filter of the estimate, per contact).
+            m_n, m_t = _cf.pair_mobilities(geom, p.hr, lub)
             d_vn = _cf.normal_velocity(geom, v, g) - _cf.normal_velocity(geom, state.v_guess, state.rate)
             # Force error on i of each contact (dt/2 times the filtered change of its rate).
             d_f = -(k.kn * d_vn / (1.0 + dt * k.kn * m_n))[:, None] * geom.n
             if has_friction:
-                m_t = m_free + 1 / (8 * jnp.pi * geom.a_i) + 1 / (8 * jnp.pi * geom.a_j)
                 d_ut = _cf.contact_velocity(geom, v, g) - _cf.contact_velocity(geom, state.v_guess, state.rate)
                 d_f = d_f - (k.kt / (1.0 + dt * k.kt * m_t))[:, None] * d_ut
             d_f = jnp.where(cf.closed[:, None], 0.5 * dt * d_f, 0.0)
@@ -352,7 +348,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         n_c = jnp.sum(cf.closed) if has_contact else jnp.zeros((), jnp.int32)
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap,
                     n_contacts=n_c, range_overflow=range_overflow,
-                    step_error=step_error(v, gammadot, obs["eta"]) if implicit else jnp.zeros(()))
+                    step_error=step_error(v, gammadot, obs["eta"]) if implicit and estimate_step_error
+                    else jnp.zeros(()))
         direct = [s.direct for s in sols] if use_direct else []
         info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct) if direct else jnp.zeros((), jnp.int32)
         if ff is not None:  # the coupled residual is the balance (velocity form)
