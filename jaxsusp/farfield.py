@@ -52,16 +52,29 @@ rigid-particle mobility (fcm.mobility, with its inner
 stresslet iteration). Solving (*) for (V, S) together instead costs ONE FFT
 round trip per Krylov iteration (fcm.apply) rather than one inner
 conjugate-gradient solve (~10-30 round trips) per outer iteration; the
-solution is the same (tested against fcm.mobility). (*) is not symmetric:
-flexible restarted GMRES (below; iterations and FFT round trips reported),
-right-preconditioned by
+solution is the same (tested against fcm.mobility). (*) is not symmetric: flexible restarted GMRES (below; iterations and FFT
+round trips reported), right-preconditioned by a two-level scheme:
+
+* one level, the near-field preconditioner P_near (block diagonal in V, S):
 
     V: (D + R_corr)^-1 D  (the near-field resistance, D the drag: inner PCG
        with the near-field block-Jacobi preconditioner; exact for the
        lubrication-stiff pairs since A ~ D^-1 (D + R_corr) when M ~ D^-1),
-    S: the isolated-sphere inverse (20/3) pi eta a^3 of M_SS.
+    S: the isolated-sphere inverse (20/3) pi eta a^3 of M_SS;
 
-The inner PCG stops on a loose tolerance: the flexible variant keeps the
+  it misses the many-body far field (M - D^-1, the V-S coupling, the periodic
+  backflow): measured at N = 200, phi 0.4, the preconditioned operator has
+  eigenvalues from 0.07 to 4.4 and GMRES needs 30 iterations to 1e-6;
+* two levels (default): the preconditioner is a fixed number
+  (coarse_iterations, 10) of GMRES iterations on the same coupled problem (*)
+  on a coarse FCM grid (2/3 of the points per side, per-kind windows), each
+  preconditioned by P_near. The coarse problem has the same near-field
+  network and the same long-range far field, resolved less finely, so the
+  outer iteration only corrects the fine grid's difference: 4-7 outer
+  iterations instead of 30-50 (benchmarks/farfield_cost.py). A coarse round
+  trip costs about a third of a fine one (n^3 and P^3 both smaller).
+
+The inner PCG stops on a loose tolerance (0.5): the flexible variant keeps the
 outer iteration exact for a preconditioner that changes between iterations.
 
 Stress: S_h = S_FCM (the rigidity stresslets of (*), isolated-sphere Einstein
@@ -69,7 +82,9 @@ stresslet included) + the correction's pair stresslets -R_SU^corr V +
 gammadot R_SE^corr : E_hat; contact stresslets are added by the caller.
 
 Cost per solve: 1 (right-hand side) + GMRES iterations + restarts + 1 (true
-residual) FFT round trips, reported in CoupledInfo.fft_round_trips.
+residual) FFT round trips, reported in CoupledInfo.fft_round_trips, plus
+coarse_iterations coarse round trips per GMRES iteration
+(CoupledInfo.coarse_round_trips).
 """
 from __future__ import annotations
 
@@ -99,6 +114,8 @@ class CoupledInfo(NamedTuple):
     converged: residual <= 10 gmres_tol.
     fft_round_trips: FFT round trips of the whole solve.
     preconditioner_iterations: inner near-field PCG iterations (no FFT).
+    coarse_round_trips: FFT round trips on the coarse grid of the two-level
+      preconditioner (0 without it).
     """
 
     iterations: jax.Array
@@ -107,6 +124,7 @@ class CoupledInfo(NamedTuple):
     converged: jax.Array
     fft_round_trips: jax.Array
     preconditioner_iterations: jax.Array
+    coarse_round_trips: jax.Array
 
 
 class CoupledSolution(NamedTuple):
@@ -129,12 +147,15 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
     Args:
       matvec: x -> A x, (n,) -> (n,).
       b: (n,) right-hand side.
-      precondition: r -> (z, inner_iterations), z ~ A^-1 r (may vary between calls).
-      x0: (n,) initial guess.
+      precondition: r -> (z, counts), z ~ A^-1 r (may vary between calls);
+        counts: int array (any fixed shape) of the preconditioner's own work,
+        summed over the calls.
+      x0: (n,) initial guess, or None: zero, and then, with max_restarts = 1,
+        no product for the initial residual (it is b).
       rtol: stop when the residual estimate |b - A x| <= rtol |b|.
       restart: Krylov dimension per cycle (static); max_restarts: cycle cap (static).
     Returns:
-      (x, iterations, cycles, inner_iterations). Gram-Schmidt is classical with
+      (x, iterations, cycles, counts summed). Gram-Schmidt is classical with
       one re-orthogonalisation (CGS2), vectorised over the masked basis.
     """
     n = b.shape[0]
@@ -142,9 +163,13 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
     target = rtol * jnp.where(b_norm > 0, b_norm, 1.0)
     rows = jnp.arange(restart + 1)
 
+    residual_is_b = x0 is None and max_restarts == 1
+    if x0 is None:
+        x0 = jnp.zeros_like(b)
+
     def cycle(carry):
         x, its, cycles, inner, _ = carry
-        r = b - matvec(x)
+        r = b if residual_is_b else b - matvec(x)
         beta = _norm(r)
         q = r / jnp.where(beta > 0, beta, 1.0)
         basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(q)
@@ -203,8 +228,9 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
         return (cycles < max_restarts) & (estimate > target)
 
     zero = jnp.zeros((), jnp.int32)
+    counts = jnp.zeros(jax.eval_shape(precondition, b)[1].shape, jnp.int32)
     x, its, cycles, inner, _ = jax.lax.while_loop(
-        more, cycle, (x0, zero, zero, zero, jnp.asarray(jnp.inf, b.dtype)))
+        more, cycle, (x0, zero, zero, counts, jnp.asarray(jnp.inf, b.dtype)))
     return x, its, cycles, inner
 
 
@@ -224,6 +250,8 @@ class FarFieldModel:
       stresslets are what the scene passes to solve (near_apply = D + R_corr).
       None when built with lubrication=False.
     correction: the fcm_pair.FCMCorrection tables (None without lubrication).
+    coarse: the coarse-grid FCMSolver of the two-level preconditioner (None:
+      one level).
     """
 
     fcm: _fcm.FCMSolver
@@ -232,6 +260,7 @@ class FarFieldModel:
     solve: Callable
     near_field: _hyd.NearFieldModel | None = None
     correction: _fcm_pair.FCMCorrection | None = None
+    coarse: _fcm.FCMSolver | None = None
 
 
 def far_field_model(
@@ -243,12 +272,16 @@ def far_field_model(
     gmres_tol: float = 1e-6,
     restart: int = 40,
     max_restarts: int = 10,
-    precondition_tol: float = 1e-1,
+    precondition_tol: float = 0.5,
     precondition_maxiter: int = 200,
     lubrication: bool = True,
     gap_cutoff: float = 1.0,
     taper: float = 0.5,
     xi_floor: float = 1e-4,
+    window_tol: float | None = 3e-3,
+    coarse_grid: int | str | None = "auto",
+    coarse_iterations: int = 10,
+    coarse_window_tol: float | None = 3e-2,
 ) -> FarFieldModel:
     """Build the coupled far-field solve (eta0 = 1, lengths in a1).
 
@@ -261,13 +294,32 @@ def far_field_model(
       n_grid: FCM grid points per side (None: from fcm_tol).
       gmres_tol: relative residual target of (*).
       restart, max_restarts: GMRES Krylov dimension and cycle cap (static).
-      precondition_tol, precondition_maxiter: inner near-field PCG of the
-        preconditioner. A loose tolerance is enough (flexible GMRES): 0.1 and
-        1e-3 give the same outer iterations (29 at N = 200, phi 0.4; 40 at
-        phi 0.52 with 75 contacts) at a third fewer inner ones.
-        precondition_maxiter = 0: block Jacobi alone, no inner PCG: 15 %
-        cheaper without contacts, 3x the outer iterations with implicit
-        contact springs (120 against 40 in the case above).
+      precondition_tol, precondition_maxiter: inner near-field PCG of P_near.
+        A loose tolerance is enough (flexible GMRES). Without the coarse level
+        0.1 and 1e-3 give the same outer iterations (29 at N = 200, phi 0.4;
+        40 at phi 0.52 with 75 contacts) at a third fewer inner ones; with it
+        0.5 is 1.5x faster than 0.1 at the same outer iterations (N = 200,
+        phi 0.4). precondition_maxiter = 0: block Jacobi alone, no inner PCG:
+        cheaper without contacts, 2-3x the work with implicit contact
+        springs (N = 300, phi 0.5, 421 contacts: 1.1 s against 0.5 s per
+        solve with the coarse level).
+      window_tol: truncation target of the Gaussian windows, sized per radius
+        kind (fcm.fcm_solver): 3e-3 gives P = 9 and 11 for radii 1 and 1.4
+        on the default grid, a velocity error of 8.5e-4 against the converged
+        FCM solution (fcm_tol 1e-8) at N = 200, phi 0.4, against 6.2e-4 for
+        the windows of fcm_tol (P = 13 for both kinds) at 1.7x the cost of a
+        round trip; None: fcm_tol.
+      coarse_grid: grid points per side of the two-level preconditioner's
+        coarse grid; "auto": 2/3 of the fine grid's, rounded up to a fast FFT
+        size (one level when the box is too small for a coarser grid to hold
+        the windows); None: one level (P_near alone).
+      coarse_iterations: coarse GMRES iterations per preconditioner call (static).
+      coarse_window_tol: window truncation of the coarse grid (None:
+        window_tol). The coarse level only preconditions, so its windows can
+        be narrow: 3e-2 (P = 5 and 7 at N = 200) keeps the outer iterations
+        (4 at N = 200, phi 0.4; 7 at N = 300, phi 0.5 with 421 contacts) and
+        makes the solve 1.5x faster than window_tol's windows without
+        contacts, 1.1x with; 1e-1 triples the outer iterations.
       lubrication: build the near-field correction (near_field, correction).
       gap_cutoff, taper, xi_floor: of the correction, as
         lubrication.pair_resistance (gap_cutoff in units of the pair's mean
@@ -284,7 +336,24 @@ def far_field_model(
         raise ValueError(f"gmres_tol and precondition_tol must lie in (0, 1), got {gmres_tol}, {precondition_tol}")
     if restart < 1 or max_restarts < 1:
         raise ValueError(f"restart and max_restarts must be >= 1, got {restart}, {max_restarts}")
-    solver = _fcm.fcm_solver(float(box_length), n_grid, radii_kinds=tuple(np.unique(radii_np)), tol=fcm_tol)
+    if coarse_iterations < 1:
+        raise ValueError(f"coarse_iterations must be >= 1, got {coarse_iterations}")
+    solver = _fcm.fcm_solver(float(box_length), n_grid, radii_kinds=tuple(np.unique(radii_np)), tol=fcm_tol,
+                             window_tol=window_tol, particle_radii=radii_np)
+    coarse = None
+    if coarse_grid is not None:
+        auto = coarse_grid == "auto"
+        n_coarse = _fcm.smooth_grid_size(math.ceil(2 * solver.grid.n_grid / 3)) if auto else coarse_grid
+        try:
+            if auto and n_coarse >= solver.grid.n_grid:
+                raise ValueError("no coarser grid")
+            coarse = _fcm.fcm_solver(float(box_length), n_coarse, radii_kinds=tuple(np.unique(radii_np)),
+                                     tol=fcm_tol, particle_radii=radii_np,
+                                     window_tol=window_tol if coarse_window_tol is None else coarse_window_tol)
+        except ValueError:
+            if not auto:
+                raise
+            coarse = None  # a box too small for a coarser grid: one level
     n = radii_np.size
     a = jnp.asarray(radii_np)
     drag = jnp.concatenate([jnp.repeat((6 * math.pi * a)[:, None], 3, 1),
@@ -340,7 +409,7 @@ def far_field_model(
             w, e = mobility(-correction(v), s)
             return join(v - w, -e)
 
-        def precondition(r):
+        def precondition_near(r):
             r_v, r_s = split(r)
             if precondition_maxiter == 0:
                 z_v, its = near_precondition(drag * r_v), jnp.zeros((), jnp.int32)
@@ -348,7 +417,23 @@ def far_field_model(
                 z_v, info = _solve.pcg(near_apply, drag * r_v, near_precondition,
                                        tol=precondition_tol, maxiter=precondition_maxiter)
                 its = info.iterations
-            return join(z_v, einstein_scale[:, None, None] * project(r_s)), its
+            # counts: (near-field PCG iterations, coarse-grid FFT round trips)
+            return join(z_v, einstein_scale[:, None, None] * project(r_s)), jnp.stack([its, jnp.zeros_like(its)])
+
+        if coarse is None:
+            precondition = precondition_near
+        else:
+            windows_c = coarse.windows(positions, a, strain_offset)
+
+            def matvec_c(x):
+                v, s = split(x)
+                u, om, e = coarse.apply_windows(windows_c, -correction(v)[:, :3], -correction(v)[:, 3:], project(s))
+                return join(v - jnp.concatenate([u, om], axis=1), -project(e))
+
+            def precondition(r):
+                # A fixed number of coarse iterations (tolerance 0): the same work every call.
+                z, its, _, inner = fgmres(matvec_c, r, precondition_near, None, 0.0, coarse_iterations, 1)
+                return z, inner.at[1].add(its)
 
         w_b, e_b = mobility(forcing, jnp.zeros((n, 3, 3), forcing.dtype))
         rhs = join(w_b, project(e_inf[None] + e_b))
@@ -360,7 +445,8 @@ def far_field_model(
         res = jnp.where(rhs_norm > 0, res, 0.0)
         v, s = split(x)
         info = CoupledInfo(iterations=its, restarts=cycles, residual=res, converged=res <= 10 * gmres_tol,
-                           fft_round_trips=its + cycles + 2, preconditioner_iterations=inner)
+                           fft_round_trips=its + cycles + 2, preconditioner_iterations=inner[0],
+                           coarse_round_trips=inner[1])
         return CoupledSolution(v, project(s), info)
 
     near_field = correction = None
@@ -371,4 +457,4 @@ def far_field_model(
         # full lubrication (drag, Einstein stresslet and the products are hydrodynamics').
         near_field = _hyd.near_field_model(a, lubrication=True, gap_cutoff=gap_cutoff,
                                            pair_resistance=correction.pair_resistance)
-    return FarFieldModel(solver, drag, einstein, solve, near_field, correction)
+    return FarFieldModel(solver, drag, einstein, solve, near_field, correction, coarse)

@@ -40,11 +40,16 @@ taking the P nodes nearest the centre along each axis (per row j along x) with
 unwrapped indices, i.e. at their minimum image since P <= n, and wrapping the
 indices mod n to address the grid (node (i, j + n) is node (i, j) shifted by the
 lattice vector (s L, L, 0)). Spreading and interpolation touch P^3 nodes per
-particle, so one round trip costs O(N P^3 + n^3 log n). The Gaussians of one
-configuration (FCMWindows: 4 N P^3 weights, 14 MB at N = 200, P = 13) are
-built once per solve and shared by all its round trips; spreading adds
-contiguous k slices (one scatter index per window row), interpolation is a
-gather and one batched contraction.
+particle, so one round trip costs O(N P^3 + n^3 log n). Given the particle
+radii (``particle_radii``), each radius kind gets a window sized for its own
+Gaussians (P = 9 and 11 for a 1:1.4 mixture at the far field's default,
+against 11 and 13 before for both), and the P^3 weights are separable,
+Delta = g_xy(i, j) g_z(k) (the x index of a row depends on j on the oblique
+grid). The Gaussians of one configuration (FCMWindows: per kind, 4 N P^3
+weights for interpolation and the separable factors for spreading) are built
+once per solve and shared by all its round trips; spreading forms its values
+from the factors and adds contiguous k slices (one scatter index per window
+row), interpolation is a gather and one batched contraction.
 
 Derivatives: everything is differentiable in positions, forces, torques, the
 ambient flow and the strain offset; the rigidity solve carries an implicit-
@@ -87,6 +92,7 @@ __all__ = [
     "simple_shear_gradient",
     "grid_for_accuracy",
     "support_half_width",
+    "smooth_grid_size",
     "fcm_solver",
     "periodic_self_mobility",
     "stresslet_stress",
@@ -149,7 +155,7 @@ _SLICE_SCATTER = jax.lax.ScatterDimensionNumbers(
     update_window_dims=(1, 2), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0, 1))
 
 
-def _smooth_size(n: int) -> int:
+def smooth_grid_size(n: int) -> int:
     """Smallest even n' >= n whose prime factors are 2, 3, 5 (fast FFT sizes)."""
     m = max(int(n), 2)
     while True:
@@ -188,7 +194,7 @@ def grid_for_accuracy(a_min: float, box_length: float, tol: float = 1e-6) -> int
         raise ValueError(f"a_min and box_length must be positive, got {a_min}, {box_length}")
     h_max = dipole_width(a_min) * math.pi / (
         math.sqrt(math.log(1.0 / tol)) * _SHEAR_RESOLUTION_FACTOR)
-    return _smooth_size(math.ceil(box_length / h_max))
+    return smooth_grid_size(math.ceil(box_length / h_max))
 
 
 def support_half_width(a_max: float, h: float, tol: float = 1e-6) -> int:
@@ -210,9 +216,13 @@ class FCMGrid:
     """Static description of the FCM grid (all Python numbers).
 
     box_length: cubic box side L (length); n_grid: points per side n;
-    half_width: Gaussian window half width p (window P = 2p + 1 nodes per side);
-    viscosity: eta; radius_range: (a_min, a_max) the grid was sized for;
-    fold_strain: whether the strain offset is folded to [-1/2, 1/2).
+    half_width: the widest Gaussian window's half width p (P = 2p + 1 nodes
+    per side); viscosity: eta; radius_range: (a_min, a_max) the grid was
+    sized for; fold_strain: whether the strain offset is folded to [-1/2, 1/2);
+    groups: the particle indices of each radius kind (tuples of ints), or
+    (None,) for one group of all particles (the solver was not given the
+    particle radii); half_widths: the window half width of each group (the
+    largest radius's when groups is (None,)).
     """
 
     box_length: float
@@ -221,6 +231,12 @@ class FCMGrid:
     viscosity: float
     radius_range: tuple[float, float]
     fold_strain: bool
+    groups: tuple = (None,)
+    half_widths: tuple = ()
+
+    def __post_init__(self):
+        if not self.half_widths:
+            object.__setattr__(self, "half_widths", (self.half_width,) * len(self.groups))
 
     @property
     def h(self) -> float:
@@ -330,33 +346,48 @@ class FCMSolver(NamedTuple):
 # ----------------------------------------------------------------------------
 
 
-class FCMWindows(NamedTuple):
-    """Per-particle Gaussian windows on the oblique grid at fixed positions.
+class KindWindows(NamedTuple):
+    """Gaussian windows of the particles of one radius kind (N_k of them), P = 2p + 1
+    nodes per side with p sized for that radius (FCMGrid.half_widths).
 
-    What every FFT round trip at one configuration shares: built once by
-    FCMSolver.windows and reused across the iterations of a solve.
-
-    index (N, P^3) int32: flat grid index of each window node, row-major over
+    index (N_k, P^3) int32: flat grid index of each window node, row-major over
       (i, j, k); the nodes run over (dj, di, dk), the x index of a row
       depending on the row j (oblique grid).
-    rows (N, P^2) int32: the (i, j) rows i n + j of the window, over (dj, di).
-    k_start (N,) int32: first k node of the window (mod n); along k a window is
+    rows (N_k, P^2) int32: the (i, j) rows i n + j of the window, over (dj, di).
+    k_start (N_k,) int32: first k node of the window (mod n); along k a window is
       P consecutive nodes, so spreading adds contiguous slices (one scatter
       index per row instead of per node).
-    weights (N, 4, P^3): Delta_M and r_d Delta_D (d = x, y, z; r = node -
-      centre, Cartesian) at the nodes: spreading is
-      f_c = Delta_M F_c - sum_d r_d Delta_D G_cd / sigma_D^2, interpolation its
-      adjoint (U_c = h^3 sum Delta_M u_c, <d_d u_c> = h^3 sum r_d Delta_D u_c
-      / sigma_D^2).
-    dipole_width (N,): sigma_D.
-    strain: the (folded) strain offset s of the lattice.
+    weights (N_k, 4, P^3): Delta_M and r_d Delta_D / sigma_D^2 (d = x, y, z;
+      r = node - centre, Cartesian) at the nodes, for interpolation
+      (U_c = h^3 sum Delta_M u_c, <d_d u_c> = h^3 sum r_d Delta_D u_c / sigma_D^2).
+    xy (N_k, 4, P^2), z (N_k, 3, P): the same Gaussians in separable form,
+      weights = xy[t] (x) z[(0, 1, 1, 2)[t]]: xy holds Delta_M's and
+      Delta_D / sigma_D^2's (x, y) factor, the latter times r_x and r_y; z holds
+      Delta_M's and Delta_D's z factor and r_z times the latter. Spreading
+      builds its P^3 values from these (a quarter of the memory traffic).
     """
 
     index: jax.Array
     rows: jax.Array
     k_start: jax.Array
     weights: jax.Array
-    dipole_width: jax.Array
+    xy: jax.Array
+    z: jax.Array
+
+
+class FCMWindows(NamedTuple):
+    """Per-particle Gaussian windows on the oblique grid at fixed positions.
+
+    What every FFT round trip at one configuration shares: built once by
+    FCMSolver.windows and reused across the iterations of a solve.
+
+    kinds: tuple of KindWindows, one per radius group of the solver
+      (FCMGrid.groups; one group of all particles when the solver was not given
+      the particle radii).
+    strain: the (folded) strain offset s of the lattice.
+    """
+
+    kinds: tuple
     strain: jax.Array
 
 
@@ -383,10 +414,18 @@ def _strain_scale(radii, forces, torques, e_inf, strain_rates, eta=1.0):
 
 def _make_operators(grid: FCMGrid):
     """The spreading, Stokes and interpolation operators of one grid (unjitted)."""
-    n, h, p, eta = grid.n_grid, grid.h, grid.half_width, grid.viscosity
-    p_nodes = grid.window
-    int_offsets = jnp.arange(-p, p + 1, dtype=jnp.int32)
+    n, h, eta = grid.n_grid, grid.h, grid.viscosity
+    p_max = max(grid.half_widths)
     cell_volume = h**3  # the oblique cell has unit shear determinant
+    groups = tuple(None if g is None else np.asarray(g, dtype=np.int32) for g in grid.groups)
+    if len(groups) == 1 and groups[0] is None:
+        order = None
+    else:
+        # Results come out kind by kind; this puts them back in particle order.
+        order = np.argsort(np.concatenate(groups)).astype(np.int32)
+
+    def take(x, g):
+        return x if g is None else x[g]
 
     # Integer wave numbers of the rfftn layout (axis 0: i, 1: j, 2: k).
     n1 = np.fft.fftfreq(n, 1.0 / n)[:, None, None]
@@ -411,7 +450,9 @@ def _make_operators(grid: FCMGrid):
         # a node's weight on its neighbour.
         return jax.lax.optimization_barrier(jnp.floor(v + 0.5).astype(jnp.int32))
 
-    def windows(positions, radii, s) -> FCMWindows:
+    def kind_windows(positions, radii, s, p) -> KindWindows:
+        int_offsets = jnp.arange(-p, p + 1, dtype=jnp.int32)
+        m = positions.shape[0]
         x, y, z = positions[:, 0], positions[:, 1], positions[:, 2]
         j = nearest(y / h)[:, None] + int_offsets  # (N, P) rows
         k = nearest(z / h)[:, None] + int_offsets
@@ -424,56 +465,64 @@ def _make_operators(grid: FCMGrid):
         ii, jj, kk = jnp.mod(i, n), jnp.mod(j, n), jnp.mod(k, n)
         index = (ii[:, :, :, None] * n + jj[:, :, None, None]) * n + kk[:, None, None, :]
 
-        def gaussian(width):
-            # Separable: Delta = gx[j, i] gy[j] gz[k] (normalised), (N, Pj, Pi, Pk).
+        def factors(width):
+            # Separable: Delta = gxy[j, i] gz[k] (normalised); gxy (N, Pj, Pi), gz (N, Pk).
             w2 = 2.0 * width**2
             gx = jnp.exp(-(rx**2) / w2[:, None, None])
             gy = jnp.exp(-(ry**2) / w2[:, None]) * (math.pi * w2[:, None]) ** -1.5
-            gz = jnp.exp(-(rz**2) / w2[:, None])
-            return (gx * gy[:, :, None])[:, :, :, None] * gz[:, None, None, :]
+            return gx * gy[:, :, None], jnp.exp(-(rz**2) / w2[:, None])
 
         sigma_d = dipole_width(radii)
-        delta_m = gaussian(monopole_width(radii))
-        delta_d = gaussian(sigma_d)
-        shape = delta_m.shape
-        weights = jnp.stack([
-            delta_m,
-            delta_d * rx[:, :, :, None],
-            delta_d * ry[:, :, None, None],
-            delta_d * rz[:, None, None, :],
-        ], axis=1).reshape(shape[0], 4, -1)
+        gxy_m, gz_m = factors(monopole_width(radii))
+        gxy_d, gz_d = factors(sigma_d)
+        # G . grad Delta_D = -(G r) Delta_D / sigma_D^2: the factors hold r Delta_D / sigma_D^2.
+        gxy_d = gxy_d / sigma_d[:, None, None] ** 2
+        xy = jnp.stack([gxy_m, rx * gxy_d, ry[:, :, None] * gxy_d, gxy_d], axis=1)  # (N, 4, Pj, Pi)
+        zf = jnp.stack([gz_m, gz_d, rz * gz_d], axis=1)  # (N, 3, Pk)
+        weights = xy[:, :, :, :, None] * zf[:, (0, 1, 1, 2), None, None, :]
         rows = ii * n + jj[:, :, None]
-        return FCMWindows(index.reshape(shape[0], -1), rows.reshape(shape[0], -1), kk[:, 0], weights,
-                          sigma_d, s)
+        return KindWindows(index.reshape(m, -1), rows.reshape(m, -1), kk[:, 0], weights.reshape(m, 4, -1),
+                           xy.reshape(m, 4, -1), zf)
+
+    def windows(positions, radii, s) -> FCMWindows:
+        return FCMWindows(tuple(kind_windows(take(positions, g), take(radii, g), s, p)
+                                for g, p in zip(groups, grid.half_widths)), s)
 
     def spread_w(win: FCMWindows, forces, torques, stresslets):
-        g = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
-        # G . grad Delta_D = -(G r) Delta_D / sigma_D^2: the weights hold r Delta_D.
-        g = g / win.dipole_width[:, None, None] ** 2
-        w = win.weights
-        # Written out rather than an einsum: XLA's CPU batched small matmul is
-        # ~4x slower than this fused elementwise expression.
-        values = (w[:, 0, :, None] * forces[:, None, :]
-                  - w[:, 1, :, None] * g[:, None, :, 0]
-                  - w[:, 2, :, None] * g[:, None, :, 1]
-                  - w[:, 3, :, None] * g[:, None, :, 2])  # (N, P^3, 3)
-        # Added as (P, 3) slices along k of a k-padded grid whose overhang is
-        # folded back (periodic in k).
-        values = values.reshape(-1, p_nodes, 3)
-        starts = jnp.stack([win.rows.reshape(-1),
-                            jnp.repeat(win.k_start, win.rows.shape[1])], axis=-1)
-        padded = jax.lax.scatter_add(
-            jnp.zeros((n * n, n + p_nodes - 1, 3), dtype=values.dtype), starts, values,
-            _SLICE_SCATTER, indices_are_sorted=False, unique_indices=False,
-            mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-        field = padded[:, :n].at[:, : p_nodes - 1].add(padded[:, n:])
+        g_all = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
+        padded = jnp.zeros((n * n, n + 2 * p_max, 3), dtype=forces.dtype)
+        for grp, w in zip(groups, win.kinds):
+            f, g = take(forces, grp), take(g_all, grp)
+            xy, zf = w.xy, w.z
+            # values[r, k, c] = xy_M F_c z_M - (xy_x g_c0 + xy_y g_c1) z_D - xy_D g_c2 (r_z z_D):
+            # the fused outer products are ~4x faster than XLA's CPU batched small matmul.
+            a_m = xy[:, 0, :, None] * f[:, None, :]
+            a_d = -(xy[:, 1, :, None] * g[:, None, :, 0] + xy[:, 2, :, None] * g[:, None, :, 1])
+            a_z = -xy[:, 3, :, None] * g[:, None, :, 2]
+            values = (a_m[:, :, None, :] * zf[:, 0, None, :, None] + a_d[:, :, None, :] * zf[:, 1, None, :, None]
+                      + a_z[:, :, None, :] * zf[:, 2, None, :, None])  # (N_k, P^2, P, 3)
+            p_nodes = zf.shape[-1]
+            # Added as (P, 3) slices along k of a k-padded grid whose overhang is
+            # folded back (periodic in k).
+            starts = jnp.stack([w.rows.reshape(-1), jnp.repeat(w.k_start, w.rows.shape[1])], axis=-1)
+            padded = jax.lax.scatter_add(
+                padded, starts, values.reshape(-1, p_nodes, 3), _SLICE_SCATTER,
+                indices_are_sorted=False, unique_indices=False,
+                mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+        field = padded[:, :n].at[:, : 2 * p_max].add(padded[:, n:])
         return jnp.moveaxis(field, -1, 0).reshape(3, n, n, n)
 
     def interpolate_w(win: FCMWindows, velocity_field):
-        u = velocity_field.reshape(3, n**3).T[win.index]  # (N, P^3, 3)
-        m = cell_volume * jnp.einsum("ntw,nwc->ntc", win.weights, u)  # (N, 4, 3)
+        flat = velocity_field.reshape(3, n**3).T
+        moments = []
+        for w in win.kinds:
+            u = flat[w.index]  # (N_k, P^3, 3)
+            moments.append(cell_volume * jnp.einsum("ntw,nwc->ntc", w.weights, u))  # (N_k, 4, 3)
+        m = jnp.concatenate(moments, axis=0) if len(moments) > 1 else moments[0]
+        if order is not None:
+            m = m[order]
         velocity = m[:, 0]
-        grad = m[:, 1:] / win.dipole_width[:, None, None] ** 2  # (N, d, c) = <d_d u_c>
+        grad = m[:, 1:]  # (N, d, c) = <d_d u_c>
         rotation = 0.5 * jnp.einsum("ijk,njk->ni", _EPS, grad)
         strain_rate = 0.5 * (grad + jnp.swapaxes(grad, 1, 2))
         return velocity, rotation, strain_rate
@@ -544,6 +593,8 @@ def fcm_solver(
     stresslet_tol: float = 1e-6,
     max_iterations: int = 200,
     fold_strain: bool = True,
+    window_tol: float | None = None,
+    particle_radii=None,
 ) -> FCMSolver:
     """Build the FCM far-field functions for a cubic Lees-Edwards box.
 
@@ -561,6 +612,12 @@ def fcm_solver(
       max_iterations: cap on conjugate-gradient iterations (static).
       fold_strain: fold the strain offset to [-1/2, 1/2) (keep True; False only
         to test that the oblique grid of s and of s + 1 describe the same flow).
+      window_tol: truncation target of the Gaussian windows (None: tol), see
+        ``support_half_width``.
+      particle_radii: None, or the (N,) radii the solver will be called with
+        (concrete): each radius kind then gets a window sized for itself
+        rather than for the largest (in a 1:1.4 mixture the small spheres' P^3
+        is 0.55x the large ones'); the radii passed later must be these.
     Returns:
       FCMSolver of jitted pure functions.
     Raises:
@@ -585,7 +642,18 @@ def fcm_solver(
         raise ValueError(f"n_grid must be an integer >= 8, got {n_grid}")
     n_grid = int(n_grid)
     h = box_length / n_grid
-    half_width = support_half_width(a_max, h, tol)
+    w_tol = tol if window_tol is None else window_tol
+    _validate_tolerance(w_tol)
+    half_width = support_half_width(a_max, h, w_tol)
+    groups, half_widths = (None,), (half_width,)
+    if particle_radii is not None:
+        r = np.asarray(particle_radii, dtype=float)
+        if r.ndim != 1 or r.size < 1 or np.any(r <= 0) or r.min() < a_min or r.max() > a_max:
+            raise ValueError(f"particle_radii must be a 1-D array of positive radii within "
+                             f"radii_kinds {radii_kinds}")
+        kinds = np.unique(r)
+        groups = tuple(tuple(int(i) for i in np.nonzero(r == a)[0]) for a in kinds)
+        half_widths = tuple(support_half_width(float(a), h, w_tol) for a in kinds)
     # A window of P <= n nodes holds each node once, at its per-axis minimum
     # image offset (|offset| <= p h < L/2).
     if 2 * half_width + 1 > n_grid:
@@ -594,7 +662,7 @@ def fcm_solver(
             f"n_grid = {n_grid} (box L = {box_length}): use a larger box or a "
             f"looser tol")
     grid = FCMGrid(float(box_length), n_grid, half_width, float(viscosity),
-                   (a_min, a_max), bool(fold_strain))
+                   (a_min, a_max), bool(fold_strain), groups, half_widths)
     strain, make_windows, spread_w, interpolate_w, stokes_s = _make_operators(grid)
     eta = grid.viscosity
 

@@ -355,6 +355,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         if ff is not None:  # the coupled residual is the balance (velocity form)
             info["balance"] = resid
             info["fft_round_trips"] = solver.fft_round_trips([s.info for s in sols])
+            info["coarse_round_trips"] = sum(s.info.coarse_round_trips for s in sols)
         return Evaluation(v, gammadot, cf_end, geom, slots, obs, info, s_guess)
 
     return evaluate, geometry

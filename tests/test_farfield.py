@@ -262,7 +262,10 @@ def test_coupled_solve_balances_forces_and_matches_fcm_mobility(rate_run):
     drag = model.drag
     f_lub = -(hydro.apply(nf, ev.v) - drag * ev.v) + hydro.shear_forcing(nf)
     assert int(ev.info["n_contacts"]) == 0  # so the forcing is lubrication only
-    solver = fcm.fcm_solver(L, radii_kinds=tuple(np.unique(sim.radii)), tol=1e-3, stresslet_tol=1e-9)
+    # The same discretisation as the scene's far field: grid of fcm_tol 1e-3,
+    # windows per radius kind at window_tol 3e-3 (far_field_model's defaults).
+    solver = fcm.fcm_solver(L, radii_kinds=tuple(np.unique(sim.radii)), tol=1e-3, stresslet_tol=1e-9,
+                            window_tol=3e-3, particle_radii=sim.radii)
     res = solver.mobility(x, radii, f_lub[:, :3], f_lub[:, 3:], state.offset, fcm.simple_shear_gradient(1.0))
     v_check = jnp.concatenate([res.velocity - x @ fcm.simple_shear_gradient(1.0).T,
                                res.angular_velocity - hydrodynamics.OMEGA_HAT], axis=1)
@@ -337,3 +340,53 @@ def test_previous_step_stresslets_warm_start_the_solve_without_changing_it():
     assert float(warm.obs["eta"]) == pytest.approx(float(cold.obs["eta"]), rel=1e-5)
     plain = simulate.make_simulation(scene.replace(far_field=False))
     assert plain.init(end.u).s_guess.shape == (0, 3, 3)
+
+
+def test_two_level_preconditioner_leaves_the_solution_unchanged():
+    """The coarse-grid preconditioner (default) and the near-field one alone solve
+    the same coupled problem: velocities and stresslets agree to the GMRES
+    tolerance, with fewer fine-grid round trips; the coarse work is reported."""
+    positions, _ = packing.random_packing(SCENE)
+    sim = simulate.make_simulation(SCENE)
+    state = sim.init(positions / SCENE.box_length)
+    state, _ = sim.advance(state, sim.params, 0.004)
+    L = sim.box_length
+    ev = sim.evaluate(state, sim.params)
+    geom = ev.geom
+    solutions = {}
+    for coarse in ("auto", None):
+        model = farfield.far_field_model(sim.radii, L, gap_cutoff=SCENE.resolved_lubrication_cutoff,
+                                         coarse_grid=coarse)
+        hydro = model.near_field
+        nf = hydro.assemble(geom)
+        x = neighbours.to_cartesian(state.u, L, state.offset)
+        sol = model.solve(x, state.offset, lambda v: hydro.apply(nf, v),
+                          _solve.block_jacobi(hydro.diagonal_blocks(nf)), hydro.shear_forcing(nf), 1.0)
+        assert bool(sol.info.converged)
+        solutions[coarse] = sol
+    two, one = solutions["auto"], solutions[None]
+    assert float(jnp.linalg.norm(two.velocity - one.velocity) / jnp.linalg.norm(one.velocity)) < 2e-5
+    assert float(jnp.linalg.norm(two.stresslets - one.stresslets) / jnp.linalg.norm(one.stresslets)) < 2e-5
+    assert int(two.info.iterations) < int(one.info.iterations) // 2
+    assert int(two.info.coarse_round_trips) > 0 and int(one.info.coarse_round_trips) == 0
+
+
+def test_forward_derivative_through_a_far_field_step_matches_finite_differences():
+    """d eta / d(positions) along one direction, of the implicit step's coupled
+    solve (FCM windows, correction, contact springs, two-level GMRES), by jvp
+    against central differences (tight solver tolerance, so the difference
+    quotient is not solver noise)."""
+    sim = simulate.make_simulation(SCENE, cg_tol=1e-11)
+    positions, _ = packing.random_packing(SCENE)
+    state = sim.init(positions / SCENE.box_length)
+    direction = jnp.asarray(np.random.default_rng(3).normal(size=state.u.shape)) * 1e-2 / SCENE.box_length
+
+    def eta(t):
+        ev = sim.evaluate(dataclasses.replace(state, u=state.u + t * direction), sim.params, dt=1e-3)
+        return ev.obs["eta"]
+
+    eta0, tangent = jax.jvp(eta, (jnp.asarray(0.0),), (jnp.asarray(1.0),))
+    h = 1e-3
+    fd = (eta(h) - eta(-h)) / (2 * h)
+    assert np.isfinite(float(tangent)) and abs(float(tangent)) > 1e-6 * float(eta0)
+    assert float(tangent) == pytest.approx(float(fd), rel=1e-4, abs=1e-7)

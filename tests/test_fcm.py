@@ -327,9 +327,17 @@ def test_windows_wrapping_the_box_match_lattice_sum_and_prebuilt_windows_match_a
     assert _rel_err(om, om_ref[0]) < tol
     assert _rel_err(e, e_ref[0]) < tol
     win = solver.windows(jnp.array(y), jnp.array(_A3), s)
-    assert win.weights.shape == (3, 4, solver.grid.window**3)
+    assert win.kinds[0].weights.shape == (3, 4, solver.grid.window**3)
     for got, want in zip(solver.apply_windows(win, *args), (u, om, e)):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * float(jnp.max(jnp.abs(want))))
+    # Windows sized per radius kind: the small spheres' is narrower, the accuracy the same.
+    per_kind = fcm.fcm_solver(box_length, n, radii_kinds=(1.0, 1.4), tol=tol, stresslet_tol=1e-10,
+                              particle_radii=_A3)
+    assert per_kind.grid.half_widths[0] < per_kind.grid.half_widths[1] == solver.grid.half_width
+    u_k, om_k, e_k = per_kind.apply(jnp.array(y), jnp.array(_A3), *args, s)
+    assert _rel_err(u_k, u_ref[0]) < tol
+    assert _rel_err(om_k, om_ref[0]) < tol
+    assert _rel_err(e_k, e_ref[0]) < tol
 
 
 def test_rigid_mobility_in_shear_matches_lattice_sum():
