@@ -320,7 +320,8 @@ class FCMSolver(NamedTuple):
         flow at the centres; U - G Y, Omega - Omega_inf are the disturbance velocities V
         of the velocity solve (docs/physics.md, "Force balance").
     windows(positions, radii, strain_offset) -> FCMWindows: the Gaussian
-        windows of one configuration (index and weights, N P^3 of each).
+        windows of one configuration (per radius kind: node indices, P^3 weights
+        and their separable factors).
     apply_windows(windows, forces, torques, stresslets) -> (U, Omega, E): apply
         on prebuilt windows; an iterative solve at fixed positions builds the
         windows once and pays only the round trips (scatter, FFT, gather).
