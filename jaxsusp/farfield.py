@@ -71,8 +71,8 @@ round trips reported), right-preconditioned by a two-level scheme:
   preconditioned by P_near. The coarse problem has the same near-field
   network and the same long-range far field, resolved less finely, so the
   outer iteration only corrects the fine grid's difference: 4-7 outer
-  iterations instead of 30-50 (benchmarks/farfield_cost.py). A coarse round
-  trip costs about a third of a fine one (n^3 and P^3 both smaller).
+  iterations instead of 24-46 (benchmarks/farfield_cost.py). A coarse round
+  trip costs 0.15-0.27 of a fine one (n^3 and P^3 both smaller; same script).
 
 The inner PCG stops on a loose tolerance (0.5): the flexible variant keeps the
 outer iteration exact for a preconditioner that changes between iterations.
@@ -399,14 +399,15 @@ def far_field_model(
         def correction(v):
             return near_apply(v) - drag * v
 
-        def mobility(v6, s):
-            u, om, e = solver.apply_windows(windows, v6[:, :3], v6[:, 3:], s)
+        def mobility(v6, s, fcm_solver=solver, fcm_windows=windows):
+            u, om, e = fcm_solver.apply_windows(fcm_windows, v6[:, :3], v6[:, 3:], s)
             return jnp.concatenate([u, om], axis=1), project(e)
 
-        def matvec(x):
+        def matvec(x, fcm_solver=solver, fcm_windows=windows):
+            """The operator of (*) on the fine grid, or on the coarse one."""
             v, s = split(x)
             s = project(s)
-            w, e = mobility(-correction(v), s)
+            w, e = mobility(-correction(v), s, fcm_solver, fcm_windows)
             return join(v - w, -e)
 
         def precondition_near(r):
@@ -426,9 +427,7 @@ def far_field_model(
             windows_c = coarse.windows(positions, a, strain_offset)
 
             def matvec_c(x):
-                v, s = split(x)
-                u, om, e = coarse.apply_windows(windows_c, -correction(v)[:, :3], -correction(v)[:, 3:], project(s))
-                return join(v - jnp.concatenate([u, om], axis=1), -project(e))
+                return matvec(x, coarse, windows_c)
 
             def precondition(r):
                 # A fixed number of coarse iterations (tolerance 0): the same work every call.
