@@ -7,7 +7,10 @@ strain per second, CG iterations and peak memory; writes
 results/forward_lfdem_scene.{json,md}. LF-DEM takes about 40 s for this on a
 2-core machine like ours (measured; benchmarks/README.md).
 
-Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200]
+--step-tol T runs the error-controlled step (make_simulation(step_tol=T)) and
+writes results/forward_lfdem_scene_step_tol_T.{json,md} instead.
+
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01]
 """
 import argparse
 import time
@@ -31,11 +34,12 @@ def main():
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--phi", type=float, default=0.45)
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
+    ap.add_argument("--step-tol", type=float, default=None)
     args = ap.parse_args()
     scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
     x, _ = random_packing(scene)
     t0 = time.perf_counter()
-    sim = make_simulation(scene)
+    sim = make_simulation(scene) if args.step_tol is None else make_simulation(scene, step_tol=args.step_tol)
     st = sim.init(x / scene.box_length)
     # Compile on a tiny chunk (a first call of the same jitted function).
     st, cs = sim.advance(st, sim.params, 1e-4)
@@ -67,6 +71,7 @@ def main():
         "phi": args.phi,
         "strain": args.strain,
         "integrator": args.integrator,
+        "step_tol": args.step_tol,
         "compile_s": t_compile,
         "wall_s": wall,
         "wall_including_compile_s": wall + t_compile,
@@ -79,7 +84,7 @@ def main():
         "lfdem_reference_s": 40.0,
     }
     table = "| quantity | value |\n|---|---|\n" + "\n".join(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items())
-    write("forward_lfdem_scene", rows, table)
+    write("forward_lfdem_scene" + ("" if args.step_tol is None else f"_step_tol_{args.step_tol:g}"), rows, table)
 
 
 if __name__ == "__main__":

@@ -275,6 +275,7 @@ def main():
     ap.add_argument("--compression-fraction", type=float, default=None,
                     help="make_simulation(compression_fraction=...): the implicit step's contact-compression bound")
     ap.add_argument("--gap-fraction", type=float, default=None, help="make_simulation(gap_fraction=...)")
+    ap.add_argument("--step-tol", type=float, default=None, help="make_simulation(step_tol=...): the error-controlled step")
     args = ap.parse_args()
     n = args.n or (100 if args.full else 40)
     strain = args.strain or (1.0 if args.full else 0.3)
@@ -283,8 +284,8 @@ def main():
     todo = cases(n)
     if args.only:
         todo = [c for c in todo if any(s in c[0] for s in args.only)]
-    sim_kw = {k: v for k, v in (("compression_fraction", args.compression_fraction), ("gap_fraction", args.gap_fraction))
-              if v is not None}
+    sim_kw = {k: v for k, v in (("compression_fraction", args.compression_fraction), ("gap_fraction", args.gap_fraction),
+                                ("step_tol", args.step_tol)) if v is not None}
     sims = Sims(args.max_steps, **sim_kw)
     t0 = time.perf_counter()
     recs, done = [], {}

@@ -17,9 +17,16 @@ standard error over packings, relative to the reference mean), steps, and
 wall time; and the error (|bias| + its error) against wall time
 (results/step_convergence.png). Writes results/step_convergence.{json,md}.
 
+--reuse FILE takes the reference's rows (or those of --reuse-labels) from
+FILE, an earlier results JSON of this script with the same --n, --phi,
+--preshear, --window, --cg-tol and seeds, instead of running it again: the
+reference costs most of the time. Everything else is run (and timed) anew.
+The reused labels are listed in the output JSON ("reused").
+
 Usage: python benchmarks/step_convergence.py [--scenarios brizmer_0.01 brizmer_1 brizmer_100 constant_0.01]
        [--seeds 1000 1001 1002 1003 1004] [--window 0.25] [--step-tols 1e-2 3e-3 1e-3]
-       [--fixed-dts 2.5e-4 6.25e-5] [--ref-dt 1.6e-5] [--out step_convergence]
+       [--fixed-dts 2.5e-4 6.25e-5] [--ref-dt 1.6e-5] [--reuse results/step_convergence.json]
+       [--out step_convergence]
 """
 import argparse
 import json
@@ -69,15 +76,36 @@ def run_window(scene, state, sim_kw, window, cg_tol):
             "wall_s": wall, "finite": bool(cs.finite)}
 
 
-def scenario(name, args):
+def reusable(args):
+    """{scenario: {label: rows}} of --reuse, checked against these settings."""
+    if not args.reuse:
+        return {}
+    with open(args.reuse) as f:
+        old = json.load(f)
+    same = ("n", "phi", "preshear", "window", "cg_tol", "seeds")
+    diff = [k for k in same if old["args"][k] != vars(args)[k]]
+    if diff:
+        raise SystemExit(f"--reuse {args.reuse}: its {', '.join(diff)} differ from this run's")
+    labels = args.reuse_labels or [methods(args)[0][0]]
+    return {res["scenario"]: {k: v for k, v in res["rows"].items() if k in labels} for res in old["results"]}
+
+
+def scenario(name, args, reuse):
     base = Scene(phi=args.phi, n_particles=args.n, **SCENARIOS[name])
     rows = {m[0]: [] for m in methods(args)}
+    reused = [label for label in rows if label in reuse.get(name, {})]
+    for label in reused:
+        rows[label] = reuse[name][label]
     for seed in args.seeds:
+        if len(reused) == len(rows):
+            break
         scene = base.replace(seed=seed)
         x, _ = random_packing(scene)
         pre = make_simulation(scene, cg_tol=args.cg_tol)
         _, st, _ = advance_until(pre, pre.init(x / scene.box_length), pre.params, args.preshear)
         for label, scene_kw, sim_kw in methods(args):
+            if label in reused:
+                continue
             r = run_window(scene.replace(**scene_kw) if scene_kw else scene, st, sim_kw, args.window, args.cg_tol)
             rows[label].append(r)
             print(f"{name} seed {seed} {label}: " + ", ".join(f"{k} {v:.5g}" if isinstance(v, float) else f"{k} {v}"
@@ -95,7 +123,7 @@ def scenario(name, args):
             s[q + "_bias"] = float(diff.mean() / scale)
             s[q + "_bias_err"] = float(diff.std(ddof=1) / math.sqrt(len(diff)) / scale) if len(diff) > 1 else float("nan")
         summary.append(s)
-    return dict(scenario=name, rows=rows, summary=summary)
+    return dict(scenario=name, rows=rows, summary=summary, reused=reused)
 
 
 def plot(results, path):
@@ -131,9 +159,13 @@ def main():
     ap.add_argument("--fixed-dts", type=float, nargs="*", default=[2.5e-4, 6.25e-5])
     ap.add_argument("--ref-dt", type=float, default=1.6e-5)
     ap.add_argument("--cg-tol", type=float, default=1e-6)
+    ap.add_argument("--reuse", default=None)
+    ap.add_argument("--reuse-labels", nargs="*", default=None,
+                    help="method labels taken from --reuse (default: the reference only)")
     ap.add_argument("--out", default="step_convergence")
     args = ap.parse_args()
-    results = [scenario(name, args) for name in args.scenarios]
+    reuse = reusable(args)
+    results = [scenario(name, args, reuse) for name in args.scenarios]
     table = ""
     for res in results:
         table += (f"\n### {res['scenario']} (N = {args.n}, phi = {args.phi}, {len(args.seeds)} packings, "
@@ -141,7 +173,8 @@ def main():
                   "| method | steps | wall s | eta | eta bias | <mu> bias | sliding fraction | sliding bias |\n"
                   "|---|---|---|---|---|---|---|---|\n")
         for s in res["summary"]:
-            table += (f"| {s['method']} | {s['steps']:.0f} | {s['wall_s']:.2f} | {s['eta']:.4g} | "
+            mark = " (reused: steps and wall s from --reuse's run)" if s["method"] in res.get("reused", []) else ""
+            table += (f"| {s['method']}{mark} | {s['steps']:.0f} | {s['wall_s']:.2f} | {s['eta']:.4g} | "
                       f"{100 * s['eta_bias']:+.2f} +- {100 * s['eta_bias_err']:.2f} % | "
                       f"{100 * s['mu_mean_bias']:+.2f} +- {100 * s['mu_mean_bias_err']:.2f} % | "
                       f"{s['sliding_fraction']:.3f} | {100 * s['sliding_fraction_bias']:+.1f} +- "

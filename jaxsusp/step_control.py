@@ -56,12 +56,22 @@ class StepSettings:
     accept_fraction, max_rejections: implicit step rejection (see the module).
     max_steps: cap on steps per advance() call (reported, never silent).
     step_tol: None (the bounds above), or the error-controlled implicit step:
-      the local error of the step in the stress, relative to the shear stress
-      and per unit strain (Evaluation.info["step_error"]), is held at step_tol;
-      a step whose error exceeds ``error_reject_factor`` step_tol is solved
-      again shorter. It replaces the compression bound; the strain, gap and
-      wall bounds and the gap rejection stay. Each next step is
-      dt (0.9 step_tol / error), within [``min_factor``, ``max_factor``] of the last.
+      the defect of each step (Evaluation.info["step_error"]: how far the
+      forces the step's velocities answer to are off the contact law and the
+      squeeze resistance at the end of the step, summed without signs as a
+      stress relative to the shear stress) is held at step_tol. It is first
+      order in dt (log-log slope 0.6-1.6, 0.9-1.0 at Gamma 1;
+      benchmarks/step_defect.py). A step
+      whose defect exceeds ``error_reject_factor`` step_tol is solved again
+      shorter. It replaces the compression bound; the strain, gap and wall
+      bounds and the gap rejection stay. Each next step is
+      dt (0.9 step_tol / defect), within [``min_factor``, ``max_factor``] of the
+      last. Measured (benchmarks/step_convergence.py, N = 50, phi 0.45, five
+      paired packings): the bias in eta falls in proportion to step_tol; 0.01
+      brings it below 1 % for the Brizmer law at Gamma 0.01, 1 and 100
+      (-0.3, -0.3, -0.7 %) at 2.4-3.7x the rules' steps, constant mu = 1 at
+      Gamma 0.01 needs 0.003 (-0.35 %). Not the default yet: at Gamma >= 1 it
+      costs more than twice the rules' steps for 1 % (docs/numerics.md).
     """
 
     dt_safety: float = 0.3

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from . import clusters as _clusters
+from . import contact as _law
 from . import contact_forces as _cf
 from . import hydrodynamics as _hyd
 from . import neighbours as _nb
@@ -190,6 +191,13 @@ def solve_flow(solver: FlowSolver, forcing_e, f_c, p, *, stress_control: bool, v
     return v, s, g, (sol_1, sol_c)
 
 
+def _safe_norm(x):
+    """|x| over the last axis with a finite (zero) gradient at x = 0 (optax.safe_norm's pattern)."""
+    sq = jnp.sum(x * x, -1)
+    ok = sq > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
 def _solve_info(solutions):
     """Iterations (summed), worst residual, all converged, dense fallbacks used."""
     infos = [s.info for s in solutions]
@@ -283,33 +291,62 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             return cf_._replace(fn=fn, ft=ft)
 
         def step_error(v, g, eta):
-            """Local error of the implicit (backward Euler) step in the stress, relative to
-            the shear stress and per unit strain (docs/numerics.md "Error-controlled step").
+            """Defect of the linearised implicit step, relative to the shear stress
+            (docs/numerics.md "Error-controlled step").
 
-            Backward Euler's local error in a state variable q is (dt/2)|q'(end) - q'(start)|
-            to leading order; the stress is carried by the contact forces, whose rates
-            are kn d(delta)/dt and -kt u_t. q'(start) comes from the previous step's
-            velocities (state.v_guess, state.rate) on the current geometry. The
-            Frobenius norm of the symmetric stress error sum_c r_c (dt/2) dF_c' / V is
-            divided by |eta gammadot| and by the strain of the step |gammadot| dt: O(dt)
-            for a first-order scheme. 0 before the first step (no previous velocities).
+            The step is one Newton iteration of backward Euler: the balance holds for
+            the contact forces linearised over the step (Fn + dt kn d(delta)/dt,
+            Ft - dt kt u_t) and for lubrication at the start geometry. The defect is
+            what backward Euler's own equations leave over at the end of the step,
+            per listed pair: the law's force at the end configuration (delta + dt
+            d(delta)/dt, spring y + dt u_t, stick or slip decided there, contacts that
+            open or close within the step included) minus the linearised force, and
+            the change of the squeeze resistance 6 pi a_red^2 / gap over the step
+            times the approach speed. Each part is summed as force moments without
+            signs, sum_c |r_c| |dF_c| / V, over |eta gammadot|.
+
+            Returns (error, parts): error = normal + tangential + squeeze, the
+            relative stress error the step's velocities answer to; parts also holds
+            "sliding", the defect of contacts sliding at the start of the step (their
+            re-stick or turn within the step), which is left out of the error: their
+            force is pinned at the Coulomb limit for the step and the next step
+            corrects it from the spring it was given. Measured
+            (benchmarks/step_defect.py), that part is flat in dt (0.13-0.18 of the
+            stress from 6e-5 to 2e-3 strain per step at mu = 1, Gamma = 0.01, where
+            6e-5 is converged to 0.15 %) and tells nothing of the bias.
             """
-            # Stiff springs relax within the step (time 1 / (k m)): backward Euler damps
-            # their error by 1 / (1 + dt k m) (Shampine's filter of the estimate, per contact).
-            m_n, m_t = _cf.pair_mobilities(geom, p.hr, lub)
-            d_vn = _cf.normal_velocity(geom, v, g) - _cf.normal_velocity(geom, state.v_guess, state.rate)
-            # Force error on i of each contact (dt/2 times the filtered change of its rate).
-            d_f = -(k.kn * d_vn / (1.0 + dt * k.kn * m_n))[:, None] * geom.n
+            r_len = _safe_norm(geom.r)
+            scale = jnp.abs(eta * g)
+            rel = lambda size: jnp.where(scale > 0, jnp.sum(r_len * size) / volume / jnp.where(scale > 0, scale, 1.0),  # noqa: E731
+                                         0.0)
+            w = _cf.normal_velocity(geom, v, g)  # d(delta)/dt = -d(gap)/dt
+            delta_end = cf.delta + dt * w
+            closed_end = geom.mask & (delta_end > 0)
+            d_end = jnp.where(closed_end, delta_end, 0.0)
+            fn_law = jnp.where(closed_end, _law.normal_force(d_end, p.lc, p.delta_c, p.hr, p.nu), 0.0)
+            fn_lin = jnp.where(cf.closed, cf.fn + dt * k.kn * w, 0.0)
+            parts = dict(normal=rel(jnp.abs(fn_law - fn_lin)))
             if has_friction:
-                d_ut = _cf.contact_velocity(geom, v, g) - _cf.contact_velocity(geom, state.v_guess, state.rate)
-                d_f = d_f - (k.kt / (1.0 + dt * k.kt * m_t))[:, None] * d_ut
-            d_f = jnp.where(cf.closed[:, None], 0.5 * dt * d_f, 0.0)
-            d_sigma = jnp.einsum("pa,pb->ab", geom.r, d_f) / volume
-            err = jnp.sqrt(jnp.sum((0.5 * (d_sigma + d_sigma.T)) ** 2))
-            strain = jnp.abs(g) * dt
-            scale = jnp.abs(eta * g) * strain
-            have_previous = jnp.any(state.v_guess != 0)
-            return jnp.where(have_previous & (scale > 0), err / jnp.where(scale > 0, scale, 1.0), 0.0)
+                u_t = _cf.contact_velocity(geom, v, g)
+                y_end = jnp.where(cf.closed[:, None], cf.y, 0.0) + dt * u_t
+                limit_end = p.friction_law.threshold(fn_law, p.lc)
+                ft_law, _, _ = _law.spring_slider(y_end, _law.tangential_stiffness(fn_law, d_end), limit_end)
+                ft_law = jnp.where(closed_end[:, None], ft_law, 0.0)
+                ft_lin = jnp.where(cf.closed[:, None], cf.ft - dt * k.kt[:, None] * u_t, 0.0)
+                # Sliding at the start: only the change of the Coulomb limit counts.
+                size_t = _safe_norm(cf.ft)
+                pinned = cf.ft * (limit_end / jnp.where(size_t > 0, size_t, 1.0))[:, None]
+                d_t = _safe_norm(jnp.where(cf.sliding[:, None] & closed_end[:, None], pinned, ft_law) - ft_lin)
+                parts["tangential"] = rel(d_t)
+                parts["sliding"] = rel(jnp.where(cf.sliding, _safe_norm(ft_law - ft_lin), 0.0))
+            if lub:
+                a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
+                floor = (0.2 * p.hr) if has_contact else 1e-4 * 0.5 * (geom.a_i + geom.a_j)
+                change = 1.0 / jnp.maximum(geom.gap - dt * w, floor) - 1.0 / jnp.maximum(geom.gap, floor)
+                real = geom.mask & (geom.i != geom.j)
+                parts["squeeze"] = rel(jnp.where(real, 6 * jnp.pi * a_red**2 * jnp.abs(change * w), 0.0))
+            error = sum(v_ for k_, v_ in parts.items() if k_ != "sliding")
+            return error, parts
 
         def contact_shear(v, g, with_forces):
             cf_ = cf if with_forces else cf._replace(fn=jnp.zeros_like(cf.fn), ft=jnp.zeros_like(cf.ft))
@@ -347,9 +384,10 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         min_gap = jnp.min(jnp.where(real & geom.mask, geom.gap, jnp.inf)) / p.hr
         n_c = jnp.sum(cf.closed) if has_contact else jnp.zeros((), jnp.int32)
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap,
-                    n_contacts=n_c, range_overflow=range_overflow,
-                    step_error=step_error(v, gammadot, obs["eta"]) if implicit and estimate_step_error
-                    else jnp.zeros(()))
+                    n_contacts=n_c, range_overflow=range_overflow, step_error=jnp.zeros(()))
+        if implicit and estimate_step_error:
+            info["step_error"], parts = step_error(v, gammadot, obs["eta"])
+            info.update({"step_error_" + key: value for key, value in parts.items()})
         direct = [s.direct for s in sols] if use_direct else []
         info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct) if direct else jnp.zeros((), jnp.int32)
         if ff is not None:  # the coupled residual is the balance (velocity form)

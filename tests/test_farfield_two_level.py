@@ -44,6 +44,7 @@ def test_two_level_preconditioner_leaves_the_solution_unchanged():
     assert int(two.info.coarse_round_trips) > 0 and int(one.info.coarse_round_trips) == 0
 
 
+@pytest.mark.slow  # about 60 s on 2 cores (the jvp compiles the coupled solve); keeps the default suite near 15 min
 def test_forward_derivative_through_a_far_field_step_matches_finite_differences():
     """d eta / d(positions) along one direction, of the implicit step's coupled
     solve (FCM windows, correction, contact springs, two-level GMRES), by jvp

@@ -1,6 +1,12 @@
-"""The experimental error-controlled implicit step (make_simulation(step_tol=...))."""
+"""The error-controlled implicit step (make_simulation(step_tol=...)): the defect
+estimate of jaxsusp.velocity.make_evaluate and the controller of
+jaxsusp.step_control."""
+import dataclasses
+
+import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxsusp import runner as _runner
 from jaxsusp.neighbours import advance_until
@@ -9,35 +15,118 @@ from jaxsusp.scene import Scene
 from jaxsusp.simulate import make_simulation
 
 
-def test_step_follows_the_tolerance_and_keeps_the_wall():
-    """Tighter step_tol, more and shorter steps (first order: steps ~ 1/step_tol within a
-    factor 3 over a decade); the proposed step travels in the state; no pair passes the
-    wall; without step_tol nothing is proposed."""
-    scene = Scene(phi=0.45, n_particles=40, mu=("brizmer",), reduced_shear_rate=0.1, seed=1001)
+@pytest.fixture(scope="module")
+def sheared():
+    """Brizmer law, phi 0.45, N = 30, Gamma 1, 0.1 strain of pre-shear with the rules."""
+    scene = Scene(phi=0.45, n_particles=30, mu=("brizmer",), reduced_shear_rate=1.0, seed=1001)
     x, _ = random_packing(scene)
     pre = make_simulation(scene)
-    _, st, _ = advance_until(pre, pre.init(x / scene.box_length), pre.params, 0.05)
-    assert np.isinf(float(st.dt_next))
-    steps = {}
-    for tol in (3.0, 0.3):
+    _, st, _ = advance_until(pre, pre.init(x / scene.box_length), pre.params, 0.1)
+    assert np.isinf(float(st.dt_next))  # the rules propose nothing
+    return scene, st
+
+
+def test_error_falls_with_the_tolerance_at_first_order(sheared):
+    """0.05 strain from one state, against a fixed step of 1e-5 (5000 steps): halving
+    step_tol halves the error of the window's eta and doubles the steps. Measured
+    (step_tol 0.04 / 0.02 / 0.01): relative error 2.1e-3 / 1.3e-3 / 7.0e-4 at 30 / 56 /
+    113 steps, log-log slope 0.7-1.0."""
+    scene, st = sheared
+    end = float(st.strain) + 0.05
+    ref = make_simulation(scene.replace(dt=1e-5))
+    _, _, cs = advance_until(ref, st, ref.params, end)
+    eta_ref = float(cs.mean["eta"])
+    errors, steps = [], []
+    tols = (0.04, 0.02, 0.01)
+    for tol in tols:
         sim = make_simulation(scene, step_tol=tol)
-        _, end, cs = advance_until(sim, st, sim.params, 0.06)
+        _, fin, cs = advance_until(sim, st, sim.params, end)
         assert bool(cs.finite) and bool(cs.all_converged)
-        assert float(cs.min_gap_over_hr) > -0.8
-        assert np.isfinite(float(end.dt_next)) and float(end.dt_next) > 0
-        steps[tol] = int(cs.steps)
-    ratio = steps[0.3] / steps[3.0]
-    assert 10 / 3 < ratio < 30, steps
+        assert np.isfinite(float(fin.dt_next)) and float(fin.dt_next) > 0
+        errors.append(abs(float(cs.mean["eta"]) / eta_ref - 1))
+        steps.append(int(cs.steps))
+    assert errors[0] > errors[1] > errors[2], errors
+    order = np.polyfit(np.log(tols), np.log(errors), 1)[0]
+    assert 0.6 < order < 1.5, (order, errors)
+    assert errors[-1] < 2e-3, errors
+    for a, b in zip(steps, steps[1:]):
+        assert 1.5 < b / a < 3.0, steps
 
 
-def test_proposed_step_survives_a_checkpoint():
-    scene = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1.0)
+def test_rejection_keeps_the_wall_under_error_control(sheared):
+    """The weak wall at Gamma = 1e3 (Lc so small that contacts are pressed onto
+    0.8 hr) under the error control: steps are rejected and no gap goes below 0.2 hr.
+    Same structure as the other tests (one compiled program)."""
+    scene, _ = sheared
+    scene = scene.replace(reduced_shear_rate=1e3)
+    sim = make_simulation(scene, step_tol=0.02)
     x, _ = random_packing(scene)
-    sim = make_simulation(scene, step_tol=1.0)
-    _, st, _ = advance_until(sim, sim.init(x / scene.box_length), sim.params, 0.01)
+    st = sim.init(x / scene.box_length)
+    rejected, gmin = 0, np.inf
+    for target in (0.05, 0.1, 0.15):
+        st, cs = _advance(sim, st, sim.params, target)
+        assert bool(cs.finite) and bool(cs.all_converged)
+        rejected += int(cs.rejected)
+        gmin = min(gmin, float(cs.min_gap_over_hr))
+    assert rejected > 0
+    assert gmin >= 0.2, gmin
+
+
+def _advance(sim, st, p, target):
+    while True:
+        new, cs = sim.advance(st, p, target)
+        if not bool(cs.overflow):
+            return new, cs
+        st = sim.reallocate(st)
+
+
+def test_forward_derivative_through_error_controlled_steps_matches_finite_differences(sheared):
+    """d<eta>/d ln Lc over 0.01 strain of error-controlled steps (the step sizes depend
+    on Lc through the defect): jax.jvp against central differences, h = 1e-4."""
+    scene, st = sheared
+    sim = make_simulation(scene, step_tol=0.02, cg_tol=1e-10)
+    end = float(st.strain) + 0.01
+    st, _ = _advance(sim, st, sim.params, float(st.strain) + 1e-4)  # settles the neighbour capacity
+
+    def eta_of_log_lc(log_lc):
+        _, cs = sim.advance(st, dataclasses.replace(sim.params, lc=jnp.exp(log_lc)), end)
+        return cs.mean["eta"]
+
+    x0 = jnp.log(sim.params.lc)
+    _, tangent = jax.jvp(eta_of_log_lc, (x0,), (jnp.ones_like(x0),))
+    h = 1e-4
+    fd = (float(eta_of_log_lc(x0 + h)) - float(eta_of_log_lc(x0 - h))) / (2 * h)
+    assert np.isfinite(float(tangent))
+    assert abs(fd) > 1e-2  # not a trivial pass: eta depends on Lc at Gamma = 1
+    assert abs(float(tangent) - fd) < 1e-4 * abs(fd) + 1e-6, (float(tangent), fd)
+
+
+def test_proposed_step_survives_a_checkpoint(sheared):
+    scene, st = sheared
+    sim = make_simulation(scene, step_tol=0.02)
+    _, st, _ = advance_until(sim, st, sim.params, float(st.strain) + 0.005)
     arrays, attrs = _runner.state_to_arrays(st)
     back = _runner.state_from_arrays(sim, arrays, attrs)
+    assert np.isfinite(float(st.dt_next))
     assert float(back.dt_next) == float(st.dt_next)
     # A checkpoint written before the field existed resumes with none proposed.
     arrays.pop("dt_next")
     assert jnp.isinf(_runner.state_from_arrays(sim, arrays, attrs).dt_next)
+
+
+def test_defect_parts_vanish_with_the_step_and_are_first_order(sheared):
+    """The defect of one step at one state: each part shrinks with dt, the total about
+    linearly (slope 0.7-1.3 over 1e-4..1e-3 strain), and it is 0 at dt -> 0."""
+    scene, st = sheared
+    sim = make_simulation(scene, step_tol=0.02)
+    g = abs(float(st.rate))
+    infos = [sim.evaluate(st, sim.params, d / g).info for d in (1e-4, 1e-3)]
+    total = [float(i["step_error"]) for i in infos]
+    assert 0 < total[0] < total[1]
+    slope = np.log(total[1] / total[0]) / np.log(10.0)
+    assert 0.7 < slope < 1.3, total
+    for part in ("normal", "tangential", "squeeze", "sliding"):
+        small, large = (float(i["step_error_" + part]) for i in infos)
+        assert 0 <= small <= large, (part, small, large)
+    tiny = float(sim.evaluate(st, sim.params, 1e-9 / g).info["step_error"])
+    assert tiny < 1e-4 * total[0]
