@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from . import contact as _law
 from .hydrodynamics import OMEGA_HAT
 
-__all__ = ["ContactForces", "contact_forces", "project_onto_law", "pair_mobilities", "particle_forces",
-           "contact_velocity", "contact_stress"]
+__all__ = ["ContactForces", "contact_forces", "project_onto_law", "pair_mobilities", "squeeze_resistance",
+           "particle_forces", "contact_velocity", "contact_stress"]
 
 
 class ContactForces(NamedTuple):
@@ -117,12 +117,18 @@ def pair_mobilities(geom, hr, lubrication: bool):
     A contact spring k relaxes in the time 1 / (k m); kn m_n and kt m_t bound the
     stiff eigenvalues of M K (free-sphere mobilities bound those with lubrication
     from above)."""
-    a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
-    r_sq = 6 * jnp.pi * a_red**2 / jnp.maximum(geom.gap, 0.2 * hr) if lubrication else 0.0
+    r_sq = squeeze_resistance(geom, geom.gap, hr) if lubrication else 0.0
     m_free = 1 / (6 * jnp.pi * geom.a_i) + 1 / (6 * jnp.pi * geom.a_j)
     m_n = 1.0 / (r_sq + 1.0 / m_free)
     m_t = m_free + 1 / (8 * jnp.pi * geom.a_i) + 1 / (8 * jnp.pi * geom.a_j)
     return m_n, m_t
+
+
+def squeeze_resistance(geom, gap, hr):
+    """Leading squeeze resistance 6 pi a_red^2 / gap of each pair, (P,), with the gap
+    held at the asperity wall 0.2 hr below it (a_red = a_i a_j / (a_i + a_j))."""
+    a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
+    return 6 * jnp.pi * a_red**2 / jnp.maximum(gap, 0.2 * hr)
 
 
 def particle_forces(geom, cf: ContactForces, n_particles: int):

@@ -191,13 +191,6 @@ def solve_flow(solver: FlowSolver, forcing_e, f_c, p, *, stress_control: bool, v
     return v, s, g, (sol_1, sol_c)
 
 
-def _safe_norm(x):
-    """|x| over the last axis with a finite (zero) gradient at x = 0 (optax.safe_norm's pattern)."""
-    sq = jnp.sum(x * x, -1)
-    ok = sq > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
 def _solve_info(solutions):
     """Iterations (summed), worst residual, all converged, dense fallbacks used."""
     infos = [s.info for s in solutions]
@@ -290,7 +283,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
                 ft = ft - dt * k.kt[:, None] * _cf.contact_velocity(geom, v, g)
             return cf_._replace(fn=fn, ft=ft)
 
-        def step_error(v, g, eta):
+        def step_error(v, g, eta, cf_lin):
             """Defect of the linearised implicit step, relative to the shear stress
             (docs/numerics.md "Error-controlled step").
 
@@ -303,7 +296,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             open or close within the step included) minus the linearised force, and
             the change of the squeeze resistance 6 pi a_red^2 / gap over the step
             times the approach speed. Each part is summed as force moments without
-            signs, sum_c |r_c| |dF_c| / V, over |eta gammadot|.
+            signs, sum_c |r_c| |dF_c| / V, over |eta gammadot|. ``cf_lin``: the
+            linearised end-of-step forces, effective(cf, v, g).
 
             Returns (error, parts): error = normal + tangential + squeeze, the
             relative stress error the step's velocities answer to; parts also holds
@@ -315,7 +309,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             stress from 6e-5 to 2e-3 strain per step at mu = 1, Gamma = 0.01, where
             6e-5 is converged to 0.15 %) and tells nothing of the bias.
             """
-            r_len = _safe_norm(geom.r)
+            norm = _cf._safe_norm
+            r_len = norm(geom.r)
             scale = jnp.abs(eta * g)
             rel = lambda size: jnp.where(scale > 0, jnp.sum(r_len * size) / volume / jnp.where(scale > 0, scale, 1.0),  # noqa: E731
                                          0.0)
@@ -324,27 +319,24 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             closed_end = geom.mask & (delta_end > 0)
             d_end = jnp.where(closed_end, delta_end, 0.0)
             fn_law = jnp.where(closed_end, _law.normal_force(d_end, p.lc, p.delta_c, p.hr, p.nu), 0.0)
-            fn_lin = jnp.where(cf.closed, cf.fn + dt * k.kn * w, 0.0)
-            parts = dict(normal=rel(jnp.abs(fn_law - fn_lin)))
+            parts = dict(normal=rel(jnp.abs(fn_law - cf_lin.fn)))
             if has_friction:
                 u_t = _cf.contact_velocity(geom, v, g)
                 y_end = jnp.where(cf.closed[:, None], cf.y, 0.0) + dt * u_t
                 limit_end = p.friction_law.threshold(fn_law, p.lc)
                 ft_law, _, _ = _law.spring_slider(y_end, _law.tangential_stiffness(fn_law, d_end), limit_end)
                 ft_law = jnp.where(closed_end[:, None], ft_law, 0.0)
-                ft_lin = jnp.where(cf.closed[:, None], cf.ft - dt * k.kt[:, None] * u_t, 0.0)
                 # Sliding at the start: only the change of the Coulomb limit counts.
-                size_t = _safe_norm(cf.ft)
+                size_t = norm(cf.ft)
                 pinned = cf.ft * (limit_end / jnp.where(size_t > 0, size_t, 1.0))[:, None]
-                d_t = _safe_norm(jnp.where(cf.sliding[:, None] & closed_end[:, None], pinned, ft_law) - ft_lin)
+                d_t = norm(jnp.where(cf.sliding[:, None] & closed_end[:, None], pinned, ft_law) - cf_lin.ft)
                 parts["tangential"] = rel(d_t)
-                parts["sliding"] = rel(jnp.where(cf.sliding, _safe_norm(ft_law - ft_lin), 0.0))
+                parts["sliding"] = rel(jnp.where(cf.sliding, norm(ft_law - cf_lin.ft), 0.0))
             if lub:
-                a_red = geom.a_i * geom.a_j / (geom.a_i + geom.a_j)
-                floor = (0.2 * p.hr) if has_contact else 1e-4 * 0.5 * (geom.a_i + geom.a_j)
-                change = 1.0 / jnp.maximum(geom.gap - dt * w, floor) - 1.0 / jnp.maximum(geom.gap, floor)
+                change = (_cf.squeeze_resistance(geom, geom.gap - dt * w, p.hr)
+                          - _cf.squeeze_resistance(geom, geom.gap, p.hr))
                 real = geom.mask & (geom.i != geom.j)
-                parts["squeeze"] = rel(jnp.where(real, 6 * jnp.pi * a_red**2 * jnp.abs(change * w), 0.0))
+                parts["squeeze"] = rel(jnp.where(real, jnp.abs(change * w), 0.0))
             error = sum(v_ for k_, v_ in parts.items() if k_ != "sliding")
             return error, parts
 
@@ -386,7 +378,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap,
                     n_contacts=n_c, range_overflow=range_overflow, step_error=jnp.zeros(()))
         if implicit and estimate_step_error:
-            info["step_error"], parts = step_error(v, gammadot, obs["eta"])
+            info["step_error"], parts = step_error(v, gammadot, obs["eta"], cf_eff)
             info.update({"step_error_" + key: value for key, value in parts.items()})
         direct = [s.direct for s in sols] if use_direct else []
         info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct) if direct else jnp.zeros((), jnp.int32)

@@ -64,20 +64,12 @@ def test_rejection_keeps_the_wall_under_error_control(sheared):
     st = sim.init(x / scene.box_length)
     rejected, gmin = 0, np.inf
     for target in (0.05, 0.1, 0.15):
-        st, cs = _advance(sim, st, sim.params, target)
+        _, st, cs = advance_until(sim, st, sim.params, target)
         assert bool(cs.finite) and bool(cs.all_converged)
         rejected += int(cs.rejected)
         gmin = min(gmin, float(cs.min_gap_over_hr))
     assert rejected > 0
     assert gmin >= 0.2, gmin
-
-
-def _advance(sim, st, p, target):
-    while True:
-        new, cs = sim.advance(st, p, target)
-        if not bool(cs.overflow):
-            return new, cs
-        st = sim.reallocate(st)
 
 
 def test_forward_derivative_through_error_controlled_steps_matches_finite_differences(sheared):
@@ -86,7 +78,7 @@ def test_forward_derivative_through_error_controlled_steps_matches_finite_differ
     scene, st = sheared
     sim = make_simulation(scene, step_tol=0.02, cg_tol=1e-10)
     end = float(st.strain) + 0.01
-    st, _ = _advance(sim, st, sim.params, float(st.strain) + 1e-4)  # settles the neighbour capacity
+    _, st, _ = advance_until(sim, st, sim.params, float(st.strain) + 1e-4)  # settles the neighbour capacity
 
     def eta_of_log_lc(log_lc):
         _, cs = sim.advance(st, dataclasses.replace(sim.params, lc=jnp.exp(log_lc)), end)
