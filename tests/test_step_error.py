@@ -28,8 +28,9 @@ def sheared():
 
 def test_error_falls_with_the_tolerance_at_first_order(sheared):
     """0.05 strain from one state, against a fixed step of 1e-5 (5000 steps): halving
-    step_tol halves the error of the window's eta and doubles the steps. Measured
-    (step_tol 0.04 / 0.02 / 0.01): relative error 2.1e-3 / 1.3e-3 / 7.0e-4 at 30 / 56 /
+    step_tol halves the error of the window's eta and doubles the steps. Measured with
+    this setup (a throwaway run printing these values, 2026-12-17; step_tol 0.04 / 0.02
+    / 0.01): relative error 2.1e-3 / 1.3e-3 / 7.0e-4 at 30 / 56 /
     113 steps, log-log slope 0.7-1.0."""
     scene, st = sheared
     end = float(st.strain) + 0.05
