@@ -28,6 +28,7 @@ two packages' command lines meet (``run`` -> :func:`jaxsusp.cli.run_main`,
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 
@@ -45,7 +46,7 @@ EXIT_REJECTED = 3
 TABLE_HEAD, TABLE_TAIL = 30, 10
 
 #: Usage line of the ``jaxsusp`` console script.
-USAGE = "usage: jaxsusp {run,fit} ...   (jaxsusp run --help, jaxsusp fit --help)"
+USAGE = "usage: jaxsusp {run,sweep,calibrate,fit} ...   (jaxsusp COMMAND --help)"
 
 
 def build_parser(prog: str = "jaxsusp fit") -> argparse.ArgumentParser:
@@ -217,6 +218,49 @@ def main(argv=None) -> int:
     return 0
 
 
+def calibrate_main(argv=None) -> int:
+    """``jaxsusp calibrate DIR --out PRIOR.json``: the closure constants of a campaign directory.
+
+    Exit status 0, or 2 (not a campaign directory, nothing finished, nothing to fit)."""
+    ap = argparse.ArgumentParser(prog="jaxsusp calibrate", description="Fit the closure's constants (eq. 3.1 per mu, "
+                                 "Table 3, the stress scale) to a campaign written by `jaxsusp sweep`, and write "
+                                 "them as a closure prior for `jaxsusp fit --closure-prior`.")
+    ap.add_argument("campaign_dir", help="campaign directory (jaxsusp sweep --out)")
+    ap.add_argument("--out", required=True, help="closure prior JSON to write")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    from jaxsusp.campaign import CampaignError
+    from jaxsusp.sweep import load_directory
+
+    from .campaign_calibration import calibrate_campaign, campaign_prior
+
+    def fail(message):
+        print(f"jaxsusp calibrate: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    try:
+        campaign, _, points = load_directory(args.campaign_dir)
+        cal = calibrate_campaign(points)
+    except (CampaignError, ValueError, OSError) as e:
+        return fail(str(e))
+    print(campaign.describe())
+    print(cal.summary())
+    try:
+        prior = campaign_prior(cal, f"jaxsusp calibrate {args.campaign_dir}: {campaign.describe().splitlines()[0]}")
+    except ValueError as e:
+        return fail(str(e))
+    extra = {"per_mu": cal.per_mu, "campaign": campaign.record(), "notes": list(cal.notes),
+             "table3_chi2": cal.table3_chi2, "table3_dof": cal.table3_dof, "closure_used": cal.closure_used,
+             "points_used": len(cal.points)}
+    try:
+        prior.to_json(args.out, extra=json.loads(json.dumps(extra, default=float).replace("NaN", "null")))
+    except OSError as e:
+        return fail(f"cannot write {args.out}: {e}")
+    print(prior.summary())
+    print(f"prior: {args.out}")
+    return 0
+
+
 def jaxsusp_main(argv=None) -> int:
     """The ``jaxsusp`` console script: ``jaxsusp run ...`` (simulator) or ``jaxsusp fit ...``."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -228,8 +272,14 @@ def jaxsusp_main(argv=None) -> int:
         from jaxsusp.cli import run_main
 
         return run_main(rest)
+    if cmd == "sweep":
+        from jaxsusp.cli import sweep_main
+
+        return sweep_main(rest)
     if cmd == "fit":
         return main(rest)
+    if cmd == "calibrate":
+        return calibrate_main(rest)
     print(f"jaxsusp: unknown command {cmd!r}\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -1,4 +1,5 @@
-"""The simulator's command line: ``jaxsusp run SCENE.toml --out RUN.h5``.
+"""The simulator's command line: ``jaxsusp run SCENE.toml --out RUN.h5`` and
+``jaxsusp sweep CAMPAIGN.toml --out DIR``.
 
 ``run`` shears the scene of a TOML file (see examples/) and prints a summary
 table of block-averaged means and errors; ``--resume`` continues a run file
@@ -13,7 +14,7 @@ import argparse
 import os
 import sys
 
-__all__ = ["build_run_parser", "format_summary", "run_main"]
+__all__ = ["build_run_parser", "build_sweep_parser", "format_summary", "run_main", "sweep_main"]
 
 
 def format_summary(result) -> str:
@@ -166,6 +167,78 @@ def run_main(argv=None) -> int:
     print(format_summary(result))
     print(f"run file: {args.out}")
     return 0
+
+
+def build_sweep_parser(prog: str = "jaxsusp sweep") -> argparse.ArgumentParser:
+    """Argument parser of ``jaxsusp sweep``."""
+    ap = argparse.ArgumentParser(
+        prog=prog, description="Run a campaign (a base scene plus axes, see examples/campaign_*.toml): one "
+        "resumable run file per task under DIR/runs, then DIR/tasks.csv, points.csv and campaign.nc. "
+        "Run again to resume: finished tasks are skipped.")
+    ap.add_argument("campaign", help="campaign TOML file")
+    ap.add_argument("--out", required=True, help="campaign directory (created; or the one this campaign started)")
+    ap.add_argument("--workers", type=int, default=None, help="LocalCluster workers (default: one per core)")
+    ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="address of an existing Dask scheduler (e.g. tcp://host:8786, or one started by "
+                    "dask-jobqueue) instead of the embedded LocalCluster")
+    ap.add_argument("--executor", choices=("dask", "serial", "threads"), default="dask",
+                    help="dask (default), serial (this process, one task after the other) or threads")
+    ap.add_argument("--list", action="store_true", help="print the tasks and their status; run nothing")
+    ap.add_argument("--tables", action="store_true",
+                    help="only rebuild DIR's tables from its run files (e.g. of a stopped sweep); run nothing")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def sweep_main(argv=None) -> int:
+    """Run ``jaxsusp sweep``; returns 0 (every task done), 1 (some task failed) or 2 (bad input)."""
+    args = build_sweep_parser().parse_args(argv)
+    from .campaign import Campaign, CampaignError
+
+    def fail(message):
+        print(f"jaxsusp sweep: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        campaign = Campaign.from_toml(args.campaign)
+        with open(args.campaign, encoding="utf-8-sig") as fh:
+            text = fh.read()
+    except (CampaignError, OSError) as e:
+        return fail(str(e))
+    if args.workers is not None and args.workers < 1:
+        return fail(f"--workers {args.workers}: must be >= 1")
+    print(campaign.describe())
+    from . import sweep as _sweep
+
+    if args.list or args.tables:
+        from .campaign_table import point_rows, write_tables
+
+        if not os.path.isdir(args.out):
+            return fail(f"--out {args.out}: no such campaign directory (nothing has run)")
+        try:
+            stored, rows, points = _sweep.load_directory(args.out)
+            from .campaign import check_record
+
+            check_record(stored.record(), campaign, args.out)
+        except CampaignError as e:
+            return fail(str(e))
+        for r in rows:
+            print(f"{r['task']:<40}{r['status']:<10}{r['strain']:>8.3g}  {r['flags']}")
+        if args.tables:
+            print("tables: " + ", ".join(write_tables(args.out, campaign, rows, point_rows(campaign, rows)).values()))
+        return 0
+    try:
+        result = _sweep.sweep(campaign, args.out, executor=args.executor, scheduler=args.scheduler,
+                              workers=args.workers, progress=not args.no_progress, campaign_text=text)
+    except CampaignError as e:
+        return fail(str(e))
+    ran = sum(o.ran for o in result.outcomes)
+    print(f"{len(result.outcomes)} tasks: {ran} run, {len(result.outcomes) - ran} already finished, "
+          f"{len(result.failed)} failed; {result.wall_s:.0f} s")
+    for o in result.failed:
+        print(f"  FAILED {o.name}: {o.message}", file=sys.stderr)
+    print("tables: " + ", ".join(result.tables.values()))
+    return 1 if result.failed else 0
 
 
 if __name__ == "__main__":

@@ -529,16 +529,7 @@ class Scene:
     @classmethod
     def from_toml(cls, path) -> "Scene":
         """Read a scene file (flat TOML, keys as :meth:`input_keys`)."""
-        with open(path, "rb") as fh:
-            data = fh.read()
-        try:
-            # utf-8-sig: a UTF-8 byte-order mark (editors on Windows write one) is accepted.
-            d = tomllib.loads(data.decode("utf-8-sig"))
-        except UnicodeDecodeError as err:
-            raise ValueError(f"Scene: {path} is not UTF-8 text: {err}") from err
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"Scene: invalid TOML in {path}: {err}") from err
-        return cls.from_dict(d)
+        return cls.from_dict(read_toml_file(path, "Scene: "))
 
     @property
     def resolved_lubrication_cutoff(self) -> float:
@@ -575,6 +566,19 @@ class Scene:
 
 
 # ---------------------------------------------------------------- helpers
+def read_toml_file(path, what: str = "") -> dict:
+    """Parse a TOML file; a UTF-8 byte-order mark (editors on Windows write one) is
+    accepted. ValueError names ``what`` and the file for text that is not UTF-8 or not TOML."""
+    with open(path, "rb") as fh:
+        data = fh.read()
+    try:
+        return tomllib.loads(data.decode("utf-8-sig"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{what}{path} is not UTF-8 text: {err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{what}invalid TOML in {path}: {err}") from err
+
+
 def _counts_for_box(length, phi, f, v1, v2):
     """Particle counts for a requested box: rounded, unless the box is already exact.
 

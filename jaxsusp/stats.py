@@ -29,6 +29,18 @@ converged: the largest SE_k among levels with >= ``min_blocks`` blocks is
 returned (conservative) and ``converged`` is False. Series of fewer than
 2 ``min_blocks`` samples get the naive error, also flagged unconverged.
 
+The start-up transient (the contact network forming from a random packing)
+is cut by :func:`mser_truncation`, the MSER-5 rule (White, Simulation 69,
+323, 1997; Franklin & White, Proc. Winter Simulation Conf. 2008): batch the
+series into means of 5 samples, and cut the d batches that minimise
+
+    MSER(d) = sum_{j>d} (b_j - mean_{j>d} b)^2 / (m - d)^2,
+
+the squared standard error of the remaining mean with its naive 1/(m - d)
+count, over d in the first half of the series (MSER is unstable near the end,
+where few batches remain); a cut at the end of that half means the series is
+still drifting there: too short to tell the transient from the steady state.
+
 Everything here is host-side NumPy (analysis of stored series).
 """
 from __future__ import annotations
@@ -45,6 +57,7 @@ __all__ = [
     "running_mean",
     "autocorrelation",
     "integrated_autocorrelation_time",
+    "mser_truncation",
 ]
 
 
@@ -203,3 +216,38 @@ def integrated_autocorrelation_time(x, c: float = 5.0) -> float:
     ok = windows >= c * tau
     w = int(np.argmax(ok)) if ok.any() else tau.shape[0] - 1
     return float(tau[w])
+
+
+def mser_truncation(x, batch: int = 5, max_fraction: float = 0.5) -> tuple[int, bool]:
+    """Samples to discard as the start-up transient by the MSER rule (module docstring).
+
+    Args:
+      x: (n,) samples in order (e.g. chunk-averaged eta against strain).
+      batch: samples per batch (5: MSER-5).
+      max_fraction: the cut is searched over the first ``max_fraction`` of the series.
+    Returns:
+      (k, settled): discard x[:k] (k a multiple of ``batch``); settled is False
+      when the best cut is the last one searched (the MSER statistic still
+      falls at ``max_fraction``: the series drifts through its first part, and
+      the transient may not be over).
+    Raises:
+      ValueError: not 1-D, NaN/inf, batch < 1, max_fraction outside (0, 1).
+    """
+    x = _as_series(x)
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch = {batch!r} must be a positive integer")
+    if not 0.0 < max_fraction < 1.0:
+        raise ValueError(f"max_fraction = {max_fraction!r} must lie in (0, 1)")
+    m = x.shape[0] // batch
+    if m < 4:
+        return 0, False
+    b = x[: m * batch].reshape(m, batch).mean(axis=1)
+    # Suffix sums: MSER(d) for every d at once.
+    tail_sum = np.cumsum(b[::-1])[::-1]
+    tail_sq = np.cumsum((b * b)[::-1])[::-1]
+    count = np.arange(m, 0, -1, dtype=np.float64)
+    ss = tail_sq - tail_sum**2 / count
+    mser = np.maximum(ss, 0.0)[: m - 1] / count[: m - 1] ** 2  # at least two batches kept
+    d_max = int(max_fraction * m)
+    d = int(np.argmin(mser[: d_max + 1]))
+    return d * batch, d < d_max

@@ -65,7 +65,7 @@ def test_dispatcher_usage_and_exit_codes(capsys):
     assert jaxsusp_main([]) == 2
     assert capsys.readouterr().out.strip() == USAGE
     assert jaxsusp_main(["--help"]) == 0 and jaxsusp_main(["-h"]) == 0
-    assert "jaxsusp {run,fit}" in capsys.readouterr().out
+    assert "jaxsusp {run,sweep,calibrate,fit}" in capsys.readouterr().out
     assert jaxsusp_main(["bogus"]) == 2
     err = capsys.readouterr().err
     assert "jaxsusp: unknown command 'bogus'" in err and USAGE in err
