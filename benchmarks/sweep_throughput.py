@@ -51,7 +51,6 @@ def main():
     args = ap.parse_args()
     from jaxsusp.campaign import Campaign
     from jaxsusp.campaign_table import task_rows
-    from jaxsusp.sweep import sweep
 
     work = tempfile.mkdtemp(prefix="sweep_throughput_")
     path = os.path.join(work, "c.toml")

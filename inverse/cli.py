@@ -28,7 +28,6 @@ two packages' command lines meet (``run`` -> :func:`jaxsusp.cli.run_main`,
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
@@ -249,11 +248,14 @@ def calibrate_main(argv=None) -> int:
         prior = campaign_prior(cal, f"jaxsusp calibrate {args.campaign_dir}: {campaign.describe().splitlines()[0]}")
     except ValueError as e:
         return fail(str(e))
-    extra = {"per_mu": cal.per_mu, "campaign": campaign.record(), "notes": list(cal.notes),
-             "table3_chi2": cal.table3_chi2, "table3_dof": cal.table3_dof, "closure_used": cal.closure_used,
-             "points_used": len(cal.points)}
+    from .jsonio import json_number
+
+    per_mu = [{k: json_number(v) if isinstance(v, float) else v for k, v in row.items()} for row in cal.per_mu]
+    extra = {"per_mu": per_mu, "campaign": campaign.record(), "notes": list(cal.notes),
+             "table3_chi2": json_number(cal.table3_chi2), "table3_dof": cal.table3_dof,
+             "closure_used": cal.closure_used, "points_used": len(cal.points)}
     try:
-        prior.to_json(args.out, extra=json.loads(json.dumps(extra, default=float).replace("NaN", "null")))
+        prior.to_json(args.out, extra=extra)
     except OSError as e:
         return fail(f"cannot write {args.out}: {e}")
     print(prior.summary())

@@ -43,12 +43,11 @@ import dataclasses
 import itertools
 import json
 import math
-import numbers
 import os
 from typing import Any, Mapping
 
-from .scene import Scene, read_toml_file
-from .scene import _normalise_friction_spec as normalise_friction_spec
+from .scene import Scene, _as_float, _as_int, read_toml_file
+from .scene import _normalise_friction_spec as normalise_friction_spec  # the Scene's own law parser
 
 __all__ = ["AXES", "Campaign", "CampaignError", "Task", "check_record", "law_label"]
 
@@ -364,12 +363,10 @@ def _axis_value(axis: str, value):
 
 
 def _number(name, value, where="[campaign]") -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise CampaignError(f"{where}: {name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise CampaignError(f"{where}: {name} = {value} must be finite")
-    return value
+    try:
+        return _as_float(name, value, owner=f"{where}: ")
+    except ValueError as err:
+        raise CampaignError(str(err)) from None
 
 
 def _positive(name, value) -> float:
@@ -380,8 +377,10 @@ def _positive(name, value) -> float:
 
 
 def _integer(name, value, lowest, where="[campaign]") -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise CampaignError(f"{where}: {name} must be an integer, got {value!r}")
+    try:
+        value = _as_int(name, value, owner=f"{where}: ")
+    except ValueError as err:
+        raise CampaignError(str(err)) from None
     if value < lowest:
         raise CampaignError(f"{where}: {name} = {value} must be >= {lowest}")
     return int(value)

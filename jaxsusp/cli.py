@@ -205,8 +205,6 @@ def sweep_main(argv=None) -> int:
             text = fh.read()
     except (CampaignError, OSError) as e:
         return fail(str(e))
-    if args.workers is not None and args.workers < 1:
-        return fail(f"--workers {args.workers}: must be >= 1")
     print(campaign.describe())
     from . import sweep as _sweep
 

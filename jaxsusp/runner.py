@@ -51,7 +51,7 @@ from . import stats as _stats
 from .scene import Scene
 from .state import OBSERVABLES, PER_CONTACT, SimState
 
-__all__ = ["RunResult", "run", "SUMMARY_KEYS", "state_to_arrays", "state_from_arrays", "SimulationError",
+__all__ = ["RunResult", "run", "runner_simulation", "SUMMARY_KEYS", "state_to_arrays", "state_from_arrays", "SimulationError",
            "NonPhysicalStateError", "StepCollapseError"]
 
 #: Observables summarised with block-averaged errors at the end of a run.
@@ -211,6 +211,15 @@ def _chunk_step_cap(scene, output_every: float):
     return max(1000, int(math.ceil(output_every / MIN_MEAN_STRAIN_STEP)))
 
 
+def runner_simulation(scene, **settings):
+    """The Simulation :func:`run` builds for ``scene`` (the chunk step cap applied), with
+    ``settings`` of :func:`jaxsusp.make_simulation` (e.g. ``step_tol``) added."""
+    cap = _chunk_step_cap(scene, float(scene.protocol.output_every))
+    if cap is not None:
+        settings.setdefault("max_steps", cap)
+    return _sim.make_simulation(scene, **settings)
+
+
 def _what_to_change(scene) -> str:
     if scene.structure.control == "stress":
         return "lower phi, a higher imposed stress (a packing jammed at this stress does not flow), or a smaller fixed dt"
@@ -349,11 +358,7 @@ def run(
                                  "write a new run")
         # A second run of the same scene reads its compiled program back (off: JAXSUSP_COMPILATION_CACHE=0).
         _compilation_cache.enable()
-        if simulation is not None:
-            sim = simulation
-        else:
-            cap = _chunk_step_cap(scene, d_out)
-            sim = _sim.make_simulation(scene) if cap is None else _sim.make_simulation(scene, max_steps=cap)
+        sim = simulation if simulation is not None else runner_simulation(scene)
         p = params if params is not None else sim.params
 
         rf = None

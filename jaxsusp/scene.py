@@ -642,18 +642,20 @@ def _normalise_friction_spec(spec):
     return (kind, *values)
 
 
-def _as_float(name, value) -> float:
+def _as_float(name, value, owner: str = "Scene.") -> float:
+    """A finite float of a number (not a bool); ValueError names ``owner + name``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise ValueError(f"Scene.{name} must be a number, got {value!r}")
+        raise ValueError(f"{owner}{name} must be a number, got {value!r}")
     value = float(value)
     if not math.isfinite(value):
-        raise ValueError(f"Scene.{name} = {value} must be finite (NaN/inf not allowed)")
+        raise ValueError(f"{owner}{name} = {value} must be finite (NaN/inf not allowed)")
     return value
 
 
-def _as_int(name, value) -> int:
+def _as_int(name, value, owner: str = "Scene.") -> int:
+    """An int of an integer (not a bool); ValueError names ``owner + name``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"Scene.{name} must be an integer, got {value!r}")
+        raise ValueError(f"{owner}{name} must be an integer, got {value!r}")
     return int(value)
 
 

@@ -22,9 +22,8 @@ Executors:
 * ``"threads"``: a thread pool in this process (for comparison; the GIL and
   XLA's own threads share the cores).
 
-A task is finished when its run file has its summary and the extension rule
-(:func:`jaxsusp.campaign_table.next_strain`) asks for nothing more; a sweep run
-again skips it. A task that stops on a :class:`jaxsusp.runner.SimulationError`
+A task is finished when its run file ended at the strain the extension rule
+asks for (:func:`jaxsusp.campaign_table.plan`); a sweep run again skips it. A task that stops on a :class:`jaxsusp.runner.SimulationError`
 (jammed, non-physical) leaves ``runs/<task>.failed`` with the message and is
 tried again by the next sweep (from its last checkpoint).
 """
@@ -100,10 +99,7 @@ def run_task(task: Task, campaign: Campaign, runs_dir: str) -> TaskOutcome:
         if done:
             break
         if sim is None and campaign.step_tol is not None:
-            from .simulate import make_simulation
-
-            cap = runner._chunk_step_cap(task.scene, d_out)
-            sim = make_simulation(task.scene, step_tol=campaign.step_tol, max_steps=cap or 2_000_000)
+            sim = runner.runner_simulation(task.scene, step_tol=campaign.step_tol)
         try:
             runner.run(task.scene, strain=target, out=path, resume=os.path.exists(path), progress=False,
                        simulation=sim)
@@ -133,13 +129,7 @@ def prepare_directory(campaign: Campaign, out_dir: str, campaign_text: str | Non
     record_path = os.path.join(out_dir, "campaign.json")
     runs = os.path.join(out_dir, "runs")
     if os.path.exists(record_path):
-        try:
-            with open(record_path) as fh:
-                stored = json.load(fh)
-        except (OSError, ValueError) as err:
-            raise CampaignError(f"{record_path} is unreadable ({err}); it is not touched. Use a new --out "
-                                "directory") from None
-        check_record(stored.get("record", {}), campaign, out_dir)
+        check_record(_read_record(record_path).get("record", {}), campaign, out_dir)
     else:
         if os.path.isdir(out_dir) and os.listdir(out_dir):
             raise CampaignError(f"--out {out_dir} exists and is not a campaign directory (no campaign.json): "
@@ -160,6 +150,15 @@ def prepare_directory(campaign: Campaign, out_dir: str, campaign_text: str | Non
     return runs
 
 
+def _read_record(record_path: str) -> dict:
+    try:
+        with open(record_path) as fh:
+            return json.load(fh)
+    except (OSError, ValueError) as err:
+        raise CampaignError(f"{record_path} is unreadable ({err}); it is not touched. Use a new --out "
+                            "directory") from None
+
+
 def load_directory(out_dir) -> tuple[Campaign, list[dict], list[dict]]:
     """(campaign, task rows, point rows) of a campaign directory, rebuilt from its run files
     (the state now, also of a sweep still running or stopped)."""
@@ -172,11 +171,10 @@ def load_directory(out_dir) -> tuple[Campaign, list[dict], list[dict]]:
     if not os.path.exists(record_path):
         raise CampaignError(f"{out_dir} is not a campaign directory (no campaign.json: write one with "
                             "`jaxsusp sweep CAMPAIGN.toml --out DIR`)")
+    stored = _read_record(record_path)
     try:
-        with open(record_path) as fh:
-            stored = json.load(fh)
         campaign = Campaign.from_record(stored["record"], stored.get("name", ""))
-    except (OSError, ValueError, KeyError) as err:
+    except (ValueError, KeyError) as err:
         raise CampaignError(f"{record_path} is unreadable: {err}") from None
     rows = task_rows(campaign, os.path.join(out_dir, "runs"))
     return campaign, rows, point_rows(campaign, rows)
@@ -216,9 +214,10 @@ def sweep(campaign: Campaign, out_dir, *, executor: str = "dask", scheduler: str
         tasks = campaign.tasks()
         rows = task_rows(campaign, runs, tasks)
         done_strain = sum(r["strain"] for r in rows if math.isfinite(r["strain"]))
-        todo = [t for t, r in zip(tasks, rows) if not _finished(r, campaign)]
+        finished = {r["task"] for r in rows if r["status"] == "done"}
+        todo = [t for t in tasks if t.name not in finished]
         outcomes = {r["task"]: TaskOutcome(r["task"], "done", r["strain"], 0, False, "", 0.0)
-                    for t, r in zip(tasks, rows) if _finished(r, campaign)}
+                    for r in rows if r["task"] in finished}
         bar = _Progress(len(tasks), len(outcomes), done_strain, len(tasks) * campaign.strain, progress)
         strain_before = {r["task"]: (r["strain"] if math.isfinite(r["strain"]) else 0.0) for r in rows}
         try:
@@ -232,10 +231,6 @@ def sweep(campaign: Campaign, out_dir, *, executor: str = "dask", scheduler: str
     finally:
         lock.release()
     return SweepResult([outcomes[t.name] for t in tasks], tables, time.perf_counter() - t0)
-
-
-def _finished(row: dict, campaign: Campaign) -> bool:
-    return row["status"] == "done"
 
 
 def _execute(tasks, campaign, runs, executor, scheduler, workers):

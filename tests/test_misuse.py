@@ -18,7 +18,6 @@ from jaxsusp import runner as _runner
 from jaxsusp.cli import run_main
 from jaxsusp.runner import COLUMNS, NonPhysicalStateError, StepCollapseError, run
 from jaxsusp.scene import Scene
-from jaxsusp.simulate import make_simulation
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
@@ -34,8 +33,8 @@ def scene():
 
 @pytest.fixture(scope="module")
 def sim(scene):
-    # The settings run() itself uses (its step cap per chunk): its own make_simulation hits this compilation.
-    return make_simulation(scene, max_steps=_runner._chunk_step_cap(scene, scene.output_every))
+    # The Simulation run() itself builds (its step cap per chunk): run() hits this compilation.
+    return _runner.runner_simulation(scene)
 
 
 @pytest.fixture(scope="module")
