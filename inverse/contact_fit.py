@@ -19,7 +19,7 @@ from jaxsusp.least_squares import Damping, damped_step, laplace, limit_step, pos
 from jaxsusp.simulate import OBSERVABLES
 
 from .checks import positive_finite
-from .ensemble import Ensemble, SimulationFailure, check_ensembles, shear
+from .ensemble import Ensemble, SimulationFailure, check_ensembles, shear_members
 from .window import FIT_WRT, check_window, check_wrt, finite_difference_check, params_at, window_response
 
 __all__ = ["ContactFit", "fit_contact_parameters"]
@@ -263,8 +263,8 @@ def fit_contact_parameters(
         out = []
         for e in ens:
             p = params_at(e.params, wrt, th)
-            sts = [shear(e.simulation, st, p, float(st.strain) + reshear_strain, f"re-shear seed {e.seeds[m]}")[0]
-                   for m, st in enumerate(e.states)]
+            sts, _ = shear_members(e.simulation, e.states, p, [float(st.strain) + reshear_strain for st in e.states],
+                                   f"re-shear (seeds {e.seeds[0]}..{e.seeds[-1]})", e.batched)
             budget += e.n_members * reshear_strain
             out.append(e.replace_states(sts))
         return out

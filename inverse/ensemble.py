@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsusp import members
 from jaxsusp import neighbours as nb
 from jaxsusp.least_squares import require_x64
 from jaxsusp.packing import random_packing
@@ -36,6 +37,7 @@ __all__ = [
     "scene_params",
     "shared_simulation",
     "shear",
+    "shear_members",
     "strong",
     "uniform_capacity",
 ]
@@ -115,20 +117,37 @@ def _padded(state, capacity: int, n: int):
     return dataclasses.replace(state, nbrs=nbrs, y=y)
 
 
-def shear(sim: Simulation, state, params, strain_end: float, what: str):
+def shear(sim, state, params, strain_end: float, what: str):
     """``sim.advance`` to ``strain_end`` (neighbour overflow handled by
     :func:`jaxsusp.neighbours.advance_until`), then a finiteness check.
 
+    ``sim`` may be a :class:`jaxsusp.members.BatchedSimulation` and ``state``
+    stacked members (the stats then have a leading member axis).
     Returns (end state, ChunkStats); SimulationFailure on a non-finite state or
     a buffer that keeps overflowing."""
     try:
         start, new, cs = nb.advance_until(sim, state, params, jnp.asarray(strain_end, float), what=what)
     except nb.NeighbourOverflowError as exc:
         raise SimulationFailure(str(exc)) from exc
-    if not bool(cs.finite):
-        raise SimulationFailure(f"{what}: non-finite state between strain {float(start.strain):.6g} "
-                                f"and {strain_end:.6g}")
+    if not np.all(np.asarray(cs.finite)):
+        bad = "" if np.ndim(cs.finite) == 0 else f" (members {np.flatnonzero(~np.asarray(cs.finite)).tolist()})"
+        raise SimulationFailure(f"{what}: non-finite state between strain {float(np.max(start.strain)):.6g} "
+                                f"and {float(np.max(strain_end)):.6g}{bad}")
     return new, cs
+
+
+def shear_members(sim: Simulation, states, params, strain_end, what: str, batched: bool):
+    """Every member state to ``strain_end`` (a strain, or one per member) by :func:`shear`:
+    one by one, or stacked in one program (``batched``, :mod:`jaxsusp.members`: the
+    same numbers, for an accelerator).
+    Returns (tuple of end states, (M,) strain-averaged eta)."""
+    ends = np.broadcast_to(np.asarray(strain_end, float), (len(states),))
+    if batched:
+        new, cs = shear(members.batched_simulation(sim), members.stack(states), params, ends,
+                        f"{what} (batched members)")
+        return members.unstack(new), np.asarray(cs.mean["eta"], float)
+    out = [shear(sim, st, params, float(e), f"{what}, member {m}") for m, (st, e) in enumerate(zip(states, ends))]
+    return tuple(st for st, _ in out), np.array([float(cs.mean["eta"]) for _, cs in out])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +165,9 @@ class Ensemble:
       preshear_eta: (M, C) strain-averaged eta of each pre-shear chunk (a
         steady-state diagnostic: the last chunks should fluctuate about a level).
       preshear_wall_s: wall time of the pre-shear (s).
+      batched: the members run stacked in one compiled program
+        (:mod:`jaxsusp.members`, for an accelerator; the same numbers as one
+        by one), in the pre-shear and in every window.
     """
 
     scene: Scene
@@ -156,6 +178,7 @@ class Ensemble:
     preshear_strain: float
     preshear_eta: np.ndarray
     preshear_wall_s: float
+    batched: bool = False
 
     @property
     def n_members(self) -> int:
@@ -184,6 +207,7 @@ def presheared_ensemble(
     preshear_step: str = "fixed",
     cg_tol: float = 1e-9,
     simulation: Simulation | None = None,
+    batched: bool = False,
 ) -> Ensemble:
     """Shear ``n_members`` random packings (seeds seed0, seed0 + 1, ...) to ``preshear_strain``.
 
@@ -209,6 +233,9 @@ def presheared_ensemble(
         scenes that differ only in drive, delta_c/hr and seed).
       simulation: a prebuilt Simulation of a compatible scene (same phi, N,
         physics flags, dt, law kind); default: the shared one.
+      batched: run the members stacked in one program (vmap, :mod:`jaxsusp.members`)
+        here and in every window of the ensemble: for a GPU, where hundreds of
+        members per point fill the device. The same numbers as one by one.
     Returns:
       Ensemble.
     """
@@ -249,23 +276,17 @@ def presheared_ensemble(
             # First-step rate estimate (the shared Simulation's default is for stress 1): Einstein.
             st = dataclasses.replace(st, rate=jnp.asarray(float(params.stress) / (1 + 2.5 * scene.phi), float))
         starts.append(st)
-    states, etas = [], []
     # Common pair capacity from the start: one compilation for every member.
-    for m, st in enumerate(uniform_capacity(starts, n)):
-        seed = int(seed0) + m
-        eta = []
-        for c in range(n_chunks):
-            end = min((c + 1) * chunk_strain, preshear_strain)
-            st, cs = shear(pre_sim, st, params, end, f"pre-shear of member seed {seed}")
-            eta.append(float(cs.mean["eta"]))
-        if pre_sim is not sim:
-            # Onto the fixed-step Simulation: its own list, allocated at the state's tilt.
-            st = sim.reallocate(st, growth=1.0)
-        states.append(st)
-        etas.append(eta)
+    states = uniform_capacity(starts, n)
+    etas = np.zeros((n_members, n_chunks))
+    for c in range(n_chunks):
+        end = min((c + 1) * chunk_strain, preshear_strain)
+        states, etas[:, c] = shear_members(pre_sim, states, params, end, f"pre-shear (seeds from {seed0})", batched)
+    if pre_sim is not sim:
+        # Onto the fixed-step Simulation: its own list, allocated at the state's tilt.
+        states = [sim.reallocate(st, growth=1.0) for st in states]
     return Ensemble(scene, sim, params, uniform_capacity(states, n), tuple(range(seed0, seed0 + n_members)),
-                    preshear_strain, np.asarray(etas, float).reshape(n_members, n_chunks),
-                    time.perf_counter() - t0)
+                    preshear_strain, etas, time.perf_counter() - t0, bool(batched))
 
 
 def check_ensembles(ensembles) -> tuple:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsusp import members
 from jaxsusp import neighbours as nb
 from jaxsusp.simulate import OBSERVABLES, Params, Simulation
 
@@ -123,23 +124,36 @@ def _zero_tangent(state):
 _TANGENT_FNS: dict = {}
 
 
-def tangent_advance(sim: Simulation):
+def _jvp_advance(advance):
+    def fn(state, params, dstate, dparams, strain_end):
+        (st, cs), (dst, dcs) = jax.jvp(
+            lambda s, p: advance(s, p, strain_end), (state, params), (_float0_tangent(state, dstate), dparams))
+        return st, cs, _placeholder_tangent(st, dst), dcs.mean
+
+    return fn
+
+
+def tangent_advance(sim):
     """Jitted (state, params, dstate, dparams, strain_end) -> (state, ChunkStats, dstate, dmean).
 
     One compilation per Simulation and pair capacity: the window length, the
     parameters and the tangent direction are traced arguments. The state
     tangent is carried between calls (relax phase, then averaging phase).
+    For a :class:`jaxsusp.members.BatchedSimulation` the states, their
+    tangents, the stats and strain_end carry a leading member axis; params
+    and their tangent are shared.
     """
     entry = _TANGENT_FNS.get(id(sim))
     if entry is not None and entry[0] is sim:
         return entry[1]
+    if isinstance(sim, members.BatchedSimulation):
+        batched = members.vmap_members(_jvp_advance(sim.member_advance), in_axes=(0, None, 0, None, 0))
 
-    def fn(state, params, dstate, dparams, strain_end):
-        (st, cs), (dst, dcs) = jax.jvp(
-            lambda s, p: sim.advance(s, p, strain_end), (state, params), (_float0_tangent(state, dstate), dparams))
-        return st, cs, _placeholder_tangent(st, dst), dcs.mean
-
-    jitted = jax.jit(fn)
+        def jitted(state, params, dstate, dparams, strain_end):
+            ends = jnp.broadcast_to(jnp.asarray(strain_end, float), (members.n_members(state),))
+            return batched(state, params, dstate, dparams, ends)
+    else:
+        jitted = jax.jit(_jvp_advance(sim.advance))
     if len(_TANGENT_FNS) >= 16:
         _TANGENT_FNS.clear()
     _TANGENT_FNS[id(sim)] = (sim, jitted)
@@ -195,12 +209,14 @@ def ensemble_stderr(x: np.ndarray) -> np.ndarray:
 
 
 def _member_window(sim, state, params, ref, relax, window, wrt, observables, what):
-    """One member: (values (O,), jacobian (O, K), end state, averaged strain, info dict with
-    steps, converged, min_gap). A neighbour overflow anywhere in the window reallocates
-    the START state and redoes the whole window (:func:`jaxsusp.neighbours.advance_until`)."""
+    """One member, or stacked members on a :class:`jaxsusp.members.BatchedSimulation`:
+    (values (O,), jacobian (O, K), end state, averaged strain, info dict with steps,
+    converged, min_gap), with a leading (M,) axis on values, jacobian, strain and steps
+    for stacked members. A neighbour overflow anywhere in the window reallocates the
+    START state and redoes the whole window (:func:`jaxsusp.neighbours.advance_until`)."""
     protocol = _MemberWindow(sim, ref, relax, window, tuple(wrt), tuple(observables), what)
     try:
-        _, st, out = nb.advance_until(protocol, state, params, float(state.strain) + relax + window, what=what)
+        _, st, out = nb.advance_until(protocol, state, params, np.asarray(state.strain) + relax + window, what=what)
     except nb.NeighbourOverflowError as exc:
         raise SimulationFailure(str(exc)) from exc
     return out.values, out.jacobian, st, out.window_strain, out.info
@@ -214,17 +230,17 @@ class _WindowOutcome(NamedTuple):
     overflow: bool
     values: np.ndarray | None = None
     jacobian: np.ndarray | None = None
-    window_strain: float = 0.0
+    window_strain: float | np.ndarray = 0.0
     info: dict | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class _MemberWindow:
-    """The window protocol of one member (``relax`` strain, then the averaged ``window``,
-    with one tangent pass per parameter) as the ``advance``/``reallocate`` pair that
-    :func:`jaxsusp.neighbours.advance_until` drives."""
+    """The window protocol of one member or of stacked members (``relax`` strain, then the
+    averaged ``window``, with one tangent pass per parameter) as the ``advance``/``reallocate``
+    pair that :func:`jaxsusp.neighbours.advance_until` drives."""
 
-    sim: Simulation
+    sim: object
     ref: Params
     relax: float
     window: float
@@ -233,7 +249,7 @@ class _MemberWindow:
     what: str
 
     def advance(self, state, params, strain_end):
-        start = float(state.strain)
+        start = np.asarray(state.strain, float)
         mid, end = start + self.relax, start + self.relax + self.window
         try:
             values, jac, st, w, info = _member_window_once(self.sim, state, params, self.ref, mid, end,
@@ -255,40 +271,47 @@ def _start(state, params, ref, stress_control: bool):
     (Sigma, Lc) -> (k Sigma, k Lc), which leaves eta_S exactly unchanged (eq. 3.3).
     Returns (state, d rate/d params as a function of the parameter tangent)."""
     if not stress_control:
-        return state, lambda dp: 0.0
+        return state, lambda dp: jnp.zeros_like(state.rate)
     rate = state.rate * params.stress / ref.stress
     return dataclasses.replace(state, rate=rate), lambda dp: rate * dp.stress / params.stress
 
 
 def _member_window_once(sim, state, params, ref, mid, end, relax, wrt, observables, what):
+    """The window once (no reallocation). mid, end: () or (M,) strains."""
     state, rate_tangent = _start(state, params, ref, sim.scene.control == "stress")
+    start = np.asarray(state.strain, float)
 
     def check(cs, a, b):
-        if bool(cs.overflow):
+        if np.any(np.asarray(cs.overflow)):
             raise _Overflow
-        if not bool(cs.finite):
-            raise SimulationFailure(f"{what}: non-finite state in the window between strain {a:.6g} and {b:.6g}")
+        finite = np.asarray(cs.finite)
+        if not np.all(finite):
+            bad = "" if finite.ndim == 0 else f" (members {np.flatnonzero(~finite).tolist()})"
+            raise SimulationFailure(f"{what}: non-finite state in the window between strain "
+                                    f"{float(np.min(a)):.6g} and {float(np.max(b)):.6g}{bad}")
 
     info = dict(steps=0, converged=True, min_gap=math.inf)
 
     def note(cs):
-        info["steps"] += int(cs.steps)
-        info["converged"] &= bool(cs.all_converged)
-        info["min_gap"] = min(info["min_gap"], float(cs.min_gap_over_hr))
+        info["steps"] = info["steps"] + np.asarray(cs.steps, int)
+        info["converged"] &= bool(np.all(cs.all_converged))
+        info["min_gap"] = min(info["min_gap"], float(np.min(cs.min_gap_over_hr)))
 
-    jac = np.zeros((len(observables), len(wrt)))
+    def averages(mean):  # (O,) or (M, O)
+        return np.stack([np.asarray(mean[o], float) for o in observables], axis=-1)
+
+    jac = np.zeros(start.shape + (len(observables), len(wrt)))
     if not wrt:
         st = state
         if relax:
             st, cs = sim.advance(st, params, jnp.asarray(mid, float))
-            check(cs, float(state.strain), mid)
+            check(cs, start, mid)
             note(cs)
         st_mid = st
         st, cs = sim.advance(st, params, jnp.asarray(end, float))
         check(cs, mid, end)
         note(cs)
-        values = np.array([float(cs.mean[o]) for o in observables])
-        return values, jac, st, float(st.strain - st_mid.strain), info
+        return averages(cs.mean), jac, st, np.asarray(st.strain - st_mid.strain, float), info
     fn = tangent_advance(sim)
     values = None
     for k, name in enumerate(wrt):
@@ -297,7 +320,7 @@ def _member_window_once(sim, state, params, ref, mid, end, relax, wrt, observabl
         dst = dataclasses.replace(dst, rate=jnp.asarray(rate_tangent(dp), state.rate.dtype))
         if relax:
             st, cs, dst, _ = fn(st, params, dst, dp, jnp.asarray(mid, float))
-            check(cs, float(state.strain), mid)
+            check(cs, start, mid)
             if k == 0:
                 note(cs)
         st_mid = st
@@ -305,14 +328,14 @@ def _member_window_once(sim, state, params, ref, mid, end, relax, wrt, observabl
         check(cs, mid, end)
         if k == 0:
             note(cs)
-        v = np.array([float(cs.mean[o]) for o in observables])
+        v = averages(cs.mean)
         if values is None:
             values = v
         elif not np.allclose(v, values, rtol=1e-10, atol=0.0):
             # Deterministic primal: every tangent direction re-runs the same trajectory.
             raise SimulationFailure(f"{what}: the primal differs between tangent directions ({values} vs {v})")
-        jac[:, k] = [float(dmean[o]) for o in observables]
-    return values, jac, st, float(st.strain - st_mid.strain), info
+        jac[..., k] = averages(dmean)
+    return values, jac, st, np.asarray(st.strain - st_mid.strain, float), info
 
 
 def resolve_params(ensemble: Ensemble, params) -> Params:
@@ -352,7 +375,9 @@ def window_response(
     scene's fixed step. Derivatives with respect to ln p (p = Lc, delta_c, or
     the imposed stress) are ``jax.jvp`` tangents through ``sim.advance``, one
     pass per parameter, the state tangent carried from the relax phase into
-    the average. ``wrt=()`` runs the primal only (cheapest).
+    the average. ``wrt=()`` runs the primal only (cheapest). An ensemble made
+    with ``batched=True`` runs all its members in one vmapped program
+    (:mod:`jaxsusp.members`; the same numbers, for an accelerator).
 
     Args:
       ensemble: from :func:`presheared_ensemble` (its states are not modified;
@@ -374,6 +399,14 @@ def window_response(
     observables = check_observables(observables)
     sim = ensemble.simulation
     t0 = time.perf_counter()
+    if ensemble.batched:
+        vals, jacs, ends, strains, info = _member_window(
+            members.batched_simulation(sim), members.stack(ensemble.states), params, ensemble.params, relax,
+            window, wrt, observables, f"members seeds {ensemble.seeds[0]}..{ensemble.seeds[-1]} (batched)")
+        return WindowResponse(
+            observables, wrt, vals, jacs, vals.mean(0), ensemble_stderr(vals), jacs.mean(0), ensemble_stderr(jacs),
+            uniform_capacity(members.unstack(ends), len(sim.radii)), strains, info["steps"], info["converged"],
+            info["min_gap"], time.perf_counter() - t0)
     vals, jacs, ends, strains, steps, conv, gap = [], [], [], [], [], True, math.inf
     for m, state in enumerate(ensemble.states):
         v, j, st, w, info = _member_window(sim, state, params, ensemble.params, relax, window, wrt, observables,

@@ -13,7 +13,8 @@ Public surface (everything else is internal):
 - running: :func:`run` (HDF5 run files, resume), :func:`make_simulation`
   (the pure init/evaluate/advance functions), :class:`Params`,
   :class:`SimState`, :func:`advance_until` (advance with neighbour overflow
-  handled), :mod:`jaxsusp.compilation_cache`;
+  handled), :mod:`jaxsusp.members` (members of one scene in one vmapped
+  program), :mod:`jaxsusp.compilation_cache`;
 - statistics: :func:`block_average`.
 
 Heavy modules (jax-md) are imported on first use, and of jax-md only the
@@ -49,6 +50,7 @@ _LAZY = {
     "compilation_cache": ("compilation_cache", None),
     "random_packing": ("packing", "random_packing"),
     "validate_configuration": ("packing", "validate_configuration"),
+    "members": ("members", None),
     "lubrication": ("lubrication", None),
     "fcm": ("fcm", None),
     "farfield": ("farfield", None),

@@ -420,7 +420,7 @@ def advance_until(simulation, state, params, strain_end, *, max_reallocations: i
     """
     for _ in range(max_reallocations + 1):
         end, stats = simulation.advance(state, params, strain_end)
-        if not bool(stats.overflow):
+        if not np.any(np.asarray(stats.overflow)):  # (M,) for batched members (jaxsusp.members)
             return state, end, stats
         state = simulation.reallocate(state)
     raise NeighbourOverflowError(

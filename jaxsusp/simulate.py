@@ -52,6 +52,8 @@ class Simulation:
       integrates to ``strain_end`` with the scene's integrator.
     reallocate(state, growth=1.5) -> SimState: a wider neighbour buffer (outside
       jit; jaxsusp.neighbours.advance_until calls it on overflow).
+    solve_settings, step_settings: the settings it was built with (static;
+      jaxsusp.members builds the batched program from them).
     """
 
     scene: object
@@ -62,6 +64,8 @@ class Simulation:
     evaluate: Callable
     advance: Callable
     reallocate: Callable
+    solve_settings: _vel.SolveSettings
+    step_settings: _sc.StepSettings
 
     @property
     def structure(self):
@@ -125,7 +129,7 @@ def make_simulation(
     rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if structure.control == "stress" else 1.0
     init = functools.partial(core.init, rate0=rate0)
     return Simulation(scene, core.radii, core.box_length, scene.params(), init, core.evaluate, core.advance,
-                      core.reallocate)
+                      core.reallocate, solve, step)
 
 
 @functools.lru_cache(maxsize=16)
@@ -213,4 +217,7 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
         nbrs, y = _nb.grow(nfns, state.nbrs, state.u, state.offset, state.y, n, growth)
         return dataclasses.replace(state, nbrs=nbrs, y=y, strain_at_build=state.strain)
 
+    if solve.member_axis is not None:
+        # Batched members (jaxsusp.members): the caller vmaps with this axis name, then jits.
+        return _Compiled(radii_np, L, init, evaluate, advance, reallocate)
     return _Compiled(radii_np, L, init, jax.jit(evaluate), jax.jit(advance), reallocate)

@@ -109,21 +109,30 @@ def cholesky_solve(a: jax.Array, b: jax.Array, tol: float):
     return x, SolveInfo(jnp.zeros((), jnp.int32), res, res <= 10 * tol)
 
 
-def with_direct_fallback(iterative: Callable, dense: Callable, tol: float) -> Callable:
+def with_direct_fallback(iterative: Callable, dense: Callable, tol: float, member_axis: str | None = None) -> Callable:
     """b, x0 -> (x, SolveInfo, used_direct): the iterative solve, and where it did
     not converge a dense Cholesky solve of the same system (small systems only:
     ``dense()`` builds the (n, n) matrix, in the untaken branch at no cost).
-    The iteration count of the failed attempt is kept in the report."""
+    The iteration count of the failed attempt is kept in the report.
+
+    member_axis: the name of a ``jax.vmap`` axis of members (jaxsusp.members)
+    or None. Under vmap a per-member predicate turns the branch into a select
+    that factorises in every solve; with the axis named, the branch is taken
+    when any member's solve failed and only those members keep its result, so
+    each member gets what it would get alone."""
 
     def solve(b, x0):
         x, info = iterative(b, x0)
+        failed = ~info.converged
 
         def direct(_):
             xd, infod = cholesky_solve(dense(), b, tol)
-            return xd, infod._replace(iterations=info.iterations)
+            out = (xd, infod._replace(iterations=info.iterations))
+            if member_axis is None:
+                return out
+            return jax.tree_util.tree_map(lambda d, a: jnp.where(failed, d, a), out, (x, info))
 
-        used_direct = ~info.converged
-        x, info = jax.lax.cond(info.converged, lambda _: (x, info), direct, None)
-        return x, info, used_direct
-
+        need = failed if member_axis is None else jax.lax.pmax(failed.astype(jnp.int32), member_axis) > 0
+        x, info = jax.lax.cond(need, direct, lambda _: (x, info), None)
+        return x, info, failed
     return solve

@@ -60,6 +60,8 @@ class SolveSettings:
       6 x 6 block) or "cluster" (exact blocks of clusters of up to
       2**cluster_rounds strongly coupled particles, jaxsusp.clusters). The far
       field's inner near-field solve always uses block Jacobi.
+    member_axis: None, or the vmap axis name of batched members
+      (jaxsusp.members sets it; jaxsusp.solve.with_direct_fallback uses it).
     """
 
     cg_tol: float = 1e-6
@@ -68,6 +70,7 @@ class SolveSettings:
     range_fraction: float = 0.4
     preconditioner: str = "block_jacobi"
     cluster_rounds: int = 2
+    member_axis: str | None = None
 
     def __post_init__(self):
         if self.preconditioner not in ("block_jacobi", "cluster"):
@@ -128,7 +131,7 @@ def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_
         if direct_dense is None:
             x, info = iterative(b, x0)
             return x, info, never
-        return _solve.with_direct_fallback(iterative, direct_dense, settings.cg_tol)(b, x0)
+        return _solve.with_direct_fallback(iterative, direct_dense, settings.cg_tol, settings.member_axis)(b, x0)
 
     def solve(b, g, x0, s0=None):
         v, info, direct = velocities(b, x0)

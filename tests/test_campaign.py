@@ -250,6 +250,56 @@ def test_a_killed_sweep_resumes_with_nothing_lost_or_recomputed(serial_campaign,
     assert _same(_file_contents(third), _file_contents(fresh / "phi0.35_m0.h5"))
 
 
+@pytest.mark.slow
+def test_a_lost_worker_reruns_its_task_and_nothing_is_lost(serial_campaign, tmp_path):
+    """A worker process killed (SIGKILL) in the middle of a task: its nanny starts a new
+    worker, the scheduler gives it the task again, the task resumes from its run file's
+    checkpoint, and every run file equals the uninterrupted serial sweep's."""
+    import threading
+
+    from distributed import Client, LocalCluster
+
+    from jaxsusp.sweep import WORKER_ENV
+
+    c, serial_dir, _ = serial_campaign
+    longer = TINY.replace("strain = 0.05", "strain = 0.3")
+    campaign = Campaign.from_toml(_write(tmp_path, longer))
+    out = tmp_path / "lost"
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0",
+                           env=dict(WORKER_ENV))
+    client = Client(cluster)
+    done = {}
+    thread = threading.Thread(target=lambda: done.update(result=sweep(
+        campaign, str(out), scheduler=cluster.scheduler_address, progress=False)))
+    try:
+        thread.start()
+        # The second task (the first's structure is compiled: it runs at once) is under way.
+        second = out / "runs" / "phi0.3_m1.h5"
+        deadline = time.time() + 240
+        while time.time() < deadline and not (second.exists() and second.stat().st_size > 0):
+            time.sleep(0.1)
+        time.sleep(0.5)
+        (pid,) = client.run(os.getpid).values()
+        processing = [k for keys in client.processing().values() for k in keys]
+        assert any("phi0.3_m1" in str(k) for k in processing), f"the task ended before it could be lost: {processing}"
+        os.kill(pid, signal.SIGKILL)
+        thread.join(timeout=600)
+        assert not thread.is_alive(), "the sweep did not finish after the worker was lost"
+        (new_pid,) = client.run(os.getpid).values()
+        assert new_pid != pid
+    finally:
+        client.close()
+        cluster.close()
+    result = done["result"]
+    assert [o.status for o in result.outcomes] == ["done"] * 4
+    serial = tmp_path / "serial"
+    reference = sweep(campaign, str(serial), executor="serial", progress=False)
+    assert [o.status for o in reference.outcomes] == ["done"] * 4
+    for task in campaign.tasks():
+        assert _same(_file_contents(out / "runs" / f"{task.name}.h5"),
+                     _file_contents(serial / "runs" / f"{task.name}.h5")), task.name
+
+
 # ------------------------------------------------------------ calibration
 def _point(phi, law, eta, err, control="rate", gamma=math.nan, stress=math.nan):
     return {"phi": phi, "law": law, "mu": float(law.split()[1]) if law.startswith("constant") else math.nan,

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from inverse import simfit as sf
+from inverse.ensemble import shear_members
 from jaxsusp.closure import TABLE3, viscosity_vs_rate, viscosity_vs_stress
 from jaxsusp.friction import brizmer_law, constant
 from jaxsusp.scene import Scene
@@ -54,6 +55,33 @@ def test_forward_mode_matches_central_differences_with_common_random_numbers(ens
     assert np.all(np.abs(check.jacobian[:, 0, 0]) > 1e-2), check.jacobian
     assert check.max_rel_error < 1e-4, check.rel_error
     assert np.all(check.mean_rel_error < 1e-4)
+
+
+def test_batched_ensemble_gives_the_serial_values_and_derivatives(ensembles):
+    """The same point with its members batched into one program (jaxsusp.members; for a
+    GPU): pre-shear, window values and forward-mode Jacobians equal the serial members."""
+    serial = ensembles[1]
+    batched = sf.presheared_ensemble(serial.scene, 2, 0.2, seed0=10, batched=True)
+    assert batched.batched and not serial.batched and batched.simulation is serial.simulation
+    close = dict(rtol=1e-12, atol=1e-14)  # identical here (measured): room for another CPU's rounding
+    np.testing.assert_allclose(batched.preshear_eta, serial.preshear_eta, **close)
+    kw = dict(window=WINDOW, relax=RELAX, wrt=("log_lc", "log_delta_c"), observables=("eta", "mu_mean"))
+    r_s, r_b = sf.window_response(serial, **kw), sf.window_response(batched, **kw)
+    np.testing.assert_allclose(r_b.member_values, r_s.member_values, **close)
+    np.testing.assert_allclose(r_b.member_jacobian, r_s.member_jacobian, rtol=1e-11, atol=1e-12)
+    assert np.abs(r_s.member_jacobian[:, 0, 0]).min() > 1e-2  # the derivatives compared are not zeros
+    np.testing.assert_array_equal(r_b.steps, r_s.steps)
+    np.testing.assert_allclose(r_b.window_strain, r_s.window_strain, **close)
+    assert r_b.converged == r_s.converged
+    assert r_b.min_gap_over_hr == pytest.approx(r_s.min_gap_over_hr, rel=1e-12)
+    for a, b in zip(r_s.states, r_b.states):
+        np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), **close)
+    # The fit's re-shear between iterates runs batched too (inverse.ensemble.shear_members).
+    p = sf.params_at(serial.params, ("log_lc",), np.array([0.1]))
+    moved_s, eta_s = shear_members(serial.simulation, serial.states, p, 0.25, "test", False)
+    moved_b, eta_b = shear_members(serial.simulation, serial.states, p, 0.25, "test", True)
+    np.testing.assert_allclose(eta_b, eta_s, **close)
+    np.testing.assert_allclose(np.asarray(moved_b[1].u), np.asarray(moved_s[1].u), **close)
 
 
 def test_round_trip_recovers_lc_within_its_error(ensembles):
