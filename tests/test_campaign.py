@@ -107,6 +107,15 @@ def test_bad_campaign_files_are_refused_by_name(tmp_path, change, message):
     assert message in str(err.value) and "c.toml" in str(err.value)
 
 
+@pytest.mark.parametrize("name", sorted(p for p in os.listdir(os.path.join(os.path.dirname(__file__), "..", "examples"))
+                                         if p.startswith("campaign_") and p.endswith(".toml")))
+def test_shipped_campaign_files_expand(name):
+    """Every campaign file in examples/ is valid: all its tasks' scenes build."""
+    c = Campaign.from_toml(os.path.join(os.path.dirname(__file__), "..", "examples", name))
+    tasks = c.tasks()
+    assert len(tasks) == len({t.name for t in tasks}) >= 4
+
+
 def test_bad_toml_and_missing_file(tmp_path):
     with pytest.raises(CampaignError, match="invalid TOML"):
         Campaign.from_toml(_write(tmp_path, "[campaign\nmembers = 1"))
