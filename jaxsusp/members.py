@@ -32,13 +32,12 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import neighbours as _nb
 from .simulate import Simulation, _compiled
 
 __all__ = ["MEMBER_AXIS", "BatchedSimulation", "batched_simulation", "vmap_members", "stack", "unstack",
-           "n_members", "overflowed"]
+           "n_members"]
 
 #: Name of the vmapped member axis (the dense fallback's collective runs over it).
 MEMBER_AXIS = "members"
@@ -154,7 +153,3 @@ def unstack(states) -> tuple:
     """The M one-member SimState of a stacked state (each keeps the common capacity)."""
     return tuple(jax.tree_util.tree_map(lambda x, m=m: x[m], states) for m in range(n_members(states)))
 
-
-def overflowed(stats) -> np.ndarray:
-    """(M,) bool: which members' neighbour buffers overflowed in a batched ChunkStats."""
-    return np.asarray(stats.overflow).reshape(-1)
