@@ -60,7 +60,7 @@ def main():
             sf.window_response(ens, **kw)
             t_first = time.perf_counter() - t0
             out[batched] = (t_first, ens, sf.window_response(ens, **kw))
-        (c_s, e_s, r_s), (c_b, e_b, r_b) = out[False], out[True]
+        (c_s, e_s, r_s), (c_b, _, r_b) = out[False], out[True]
         diff = max(_rel_difference(r_b.member_values, r_s.member_values),
                    _rel_difference(r_b.member_jacobian, r_s.member_jacobian))
         # A neighbour overflow reallocates one member alone, or every member of a batch:

@@ -130,9 +130,8 @@ def shear(sim, state, params, strain_end: float, what: str):
     except nb.NeighbourOverflowError as exc:
         raise SimulationFailure(str(exc)) from exc
     if not np.all(np.asarray(cs.finite)):
-        bad = "" if np.ndim(cs.finite) == 0 else f" (members {np.flatnonzero(~np.asarray(cs.finite)).tolist()})"
         raise SimulationFailure(f"{what}: non-finite state between strain {float(np.max(start.strain)):.6g} "
-                                f"and {float(np.max(strain_end)):.6g}{bad}")
+                                f"and {float(np.max(strain_end)):.6g}{members.which_failed(cs.finite)}")
     return new, cs
 
 

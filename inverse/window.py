@@ -150,8 +150,7 @@ def tangent_advance(sim):
         batched = members.vmap_members(_jvp_advance(sim.member_advance), in_axes=(0, None, 0, None, 0))
 
         def jitted(state, params, dstate, dparams, strain_end):
-            ends = jnp.broadcast_to(jnp.asarray(strain_end, float), (members.n_members(state),))
-            return batched(state, params, dstate, dparams, ends)
+            return batched(state, params, dstate, dparams, members.per_member(strain_end, state))
     else:
         jitted = jax.jit(_jvp_advance(sim.advance))
     if len(_TANGENT_FNS) >= 16:
@@ -284,11 +283,10 @@ def _member_window_once(sim, state, params, ref, mid, end, relax, wrt, observabl
     def check(cs, a, b):
         if np.any(np.asarray(cs.overflow)):
             raise _Overflow
-        finite = np.asarray(cs.finite)
-        if not np.all(finite):
-            bad = "" if finite.ndim == 0 else f" (members {np.flatnonzero(~finite).tolist()})"
+        if not np.all(np.asarray(cs.finite)):
             raise SimulationFailure(f"{what}: non-finite state in the window between strain "
-                                    f"{float(np.min(a)):.6g} and {float(np.max(b)):.6g}{bad}")
+                                    f"{float(np.min(a)):.6g} and {float(np.max(b)):.6g}"
+                                    f"{members.which_failed(cs.finite)}")
 
     info = dict(steps=0, converged=True, min_gap=math.inf)
 
@@ -400,24 +398,22 @@ def window_response(
     sim = ensemble.simulation
     t0 = time.perf_counter()
     if ensemble.batched:
-        vals, jacs, ends, strains, info = _member_window(
+        vals, jacs, stacked, strains, info = _member_window(
             members.batched_simulation(sim), members.stack(ensemble.states), params, ensemble.params, relax,
             window, wrt, observables, f"members seeds {ensemble.seeds[0]}..{ensemble.seeds[-1]} (batched)")
-        return WindowResponse(
-            observables, wrt, vals, jacs, vals.mean(0), ensemble_stderr(vals), jacs.mean(0), ensemble_stderr(jacs),
-            uniform_capacity(members.unstack(ends), len(sim.radii)), strains, info["steps"], info["converged"],
-            info["min_gap"], time.perf_counter() - t0)
-    vals, jacs, ends, strains, steps, conv, gap = [], [], [], [], [], True, math.inf
-    for m, state in enumerate(ensemble.states):
-        v, j, st, w, info = _member_window(sim, state, params, ensemble.params, relax, window, wrt, observables,
-                                           f"member seed {ensemble.seeds[m]}")
-        vals.append(v)
-        jacs.append(j)
-        ends.append(st)
-        strains.append(w)
-        steps.append(info["steps"])
-        conv &= info["converged"]
-        gap = min(gap, info["min_gap"])
+        ends, steps, conv, gap = members.unstack(stacked), info["steps"], info["converged"], info["min_gap"]
+    else:
+        vals, jacs, ends, strains, steps, conv, gap = [], [], [], [], [], True, math.inf
+        for m, state in enumerate(ensemble.states):
+            v, j, st, w, info = _member_window(sim, state, params, ensemble.params, relax, window, wrt,
+                                               observables, f"member seed {ensemble.seeds[m]}")
+            vals.append(v)
+            jacs.append(j)
+            ends.append(st)
+            strains.append(w)
+            steps.append(info["steps"])
+            conv &= info["converged"]
+            gap = min(gap, info["min_gap"])
     vals, jacs = np.asarray(vals), np.asarray(jacs)
     return WindowResponse(
         observables, wrt, vals, jacs, vals.mean(0), ensemble_stderr(vals), jacs.mean(0), ensemble_stderr(jacs),

@@ -32,12 +32,13 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import neighbours as _nb
 from .simulate import Simulation, _compiled
 
 __all__ = ["MEMBER_AXIS", "BatchedSimulation", "batched_simulation", "vmap_members", "stack", "unstack",
-           "n_members"]
+           "n_members", "per_member", "which_failed"]
 
 #: Name of the vmapped member axis (the dense fallback's collective runs over it).
 MEMBER_AXIS = "members"
@@ -70,8 +71,7 @@ class BatchedSimulation:
     batched_advance: Callable
 
     def advance(self, states, params, strain_end):
-        strain_end = jnp.broadcast_to(jnp.asarray(strain_end, float), (n_members(states),))
-        return self.batched_advance(states, params, strain_end)
+        return self.batched_advance(states, params, per_member(strain_end, states))
 
     @property
     def scene(self):
@@ -153,3 +153,14 @@ def unstack(states) -> tuple:
     """The M one-member SimState of a stacked state (each keeps the common capacity)."""
     return tuple(jax.tree_util.tree_map(lambda x, m=m: x[m], states) for m in range(n_members(states)))
 
+
+def per_member(value, states) -> jax.Array:
+    """A () or (M,) value (a strain target) as (M,), one per member of ``states``."""
+    return jnp.broadcast_to(jnp.asarray(value, float), (n_members(states),))
+
+
+def which_failed(flags) -> str:
+    """For an error message: "" for one member's () flag, else " (members [i, ...])" naming
+    the members whose (M,) flag is False."""
+    flags = np.asarray(flags)
+    return "" if flags.ndim == 0 else f" (members {np.flatnonzero(~flags).tolist()})"

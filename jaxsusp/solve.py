@@ -135,4 +135,5 @@ def with_direct_fallback(iterative: Callable, dense: Callable, tol: float, membe
         need = failed if member_axis is None else jax.lax.pmax(failed.astype(jnp.int32), member_axis) > 0
         x, info = jax.lax.cond(need, direct, lambda _: (x, info), None)
         return x, info, failed
+
     return solve
