@@ -75,9 +75,9 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
         radii=radii, box_length=sim.box_length, contact=True, friction=True, lubrication=True, gap_cutoff=gc,
         hr=float(scene.hr), stress_control=False, hydro=hydro, ff=None, settings=_vel.SolveSettings())
     control = _sc.make_step_control(_sc.StepSettings(), fixed_dt=None, contact=True, friction=True, lubrication=True)
-    geom_all = geometry(st)
-    dt = 20.0 * float(control.implicit_step(st, p, geom_all))
-    ev = evaluate(st, p, dt, geom_all)
+    geom_all = jax.jit(geometry)(st)  # jitted: op by op, the solve took half a minute
+    dt = 20.0 * float(jax.jit(control.implicit_step)(st, p, geom_all))
+    ev = jax.jit(evaluate)(st, p, dt, geom_all)
     cf = ev.contacts
     assert int(jnp.sum(cf.closed)) >= 20
     fn, size = np.asarray(cf.fn), np.linalg.norm(np.asarray(cf.ft), axis=1)

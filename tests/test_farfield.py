@@ -320,6 +320,7 @@ def test_bad_input_raises():
         farfield.far_field_model(np.ones(2), 10.0, gmres_tol=0.0)
 
 
+@pytest.mark.slow  # about 40 s (compiles the far-field advance); keeps the default suite under 15 min
 def test_previous_step_stresslets_warm_start_the_solve_without_changing_it():
     """The state carries the last FCM stresslets (checkpointed with it); starting
     GMRES from them gives the same solution as the dilute start, in fewer

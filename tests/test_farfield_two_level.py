@@ -22,19 +22,24 @@ def test_two_level_preconditioner_leaves_the_solution_unchanged():
     positions, _ = packing.random_packing(SCENE)
     sim = simulate.make_simulation(SCENE)
     state = sim.init(positions / SCENE.box_length)
-    state, _ = sim.advance(state, sim.params, 0.004)
     L = sim.box_length
-    ev = sim.evaluate(state, sim.params)
-    geom = ev.geom
+    # The listed pairs masked to the lubrication range, as the scene's evaluation sees them.
+    geom = neighbours.pair_geometry(state.u, sim.radii, neighbours.pairs(state.nbrs), L, state.offset, jnp.inf)
+    geom = geom._replace(mask=geom.mask & (geom.gap < SCENE.resolved_lubrication_cutoff * 0.5 * (geom.a_i + geom.a_j)))
+    x = neighbours.to_cartesian(state.u, L, state.offset)
     solutions = {}
     for coarse in ("auto", None):
         model = farfield.far_field_model(sim.radii, L, gap_cutoff=SCENE.resolved_lubrication_cutoff,
                                          coarse_grid=coarse)
         hydro = model.near_field
-        nf = hydro.assemble(geom)
-        x = neighbours.to_cartesian(state.u, L, state.offset)
-        sol = model.solve(x, state.offset, lambda v: hydro.apply(nf, v),
-                          _solve.block_jacobi(hydro.diagonal_blocks(nf)), hydro.shear_forcing(nf), 1.0)
+
+        @jax.jit  # one program per preconditioner: op by op, the GMRES loops took a minute
+        def coupled(geom, x, offset):
+            nf = hydro.assemble(geom)
+            return model.solve(x, offset, lambda v: hydro.apply(nf, v),
+                               _solve.block_jacobi(hydro.diagonal_blocks(nf)), hydro.shear_forcing(nf), 1.0)
+
+        sol = coupled(geom, x, state.offset)
         assert bool(sol.info.converged)
         solutions[coarse] = sol
     two, one = solutions["auto"], solutions[None]

@@ -57,6 +57,7 @@ def test_forward_mode_matches_central_differences_with_common_random_numbers(ens
     assert np.all(check.mean_rel_error < 1e-4)
 
 
+@pytest.mark.slow  # about 50 s (two batched programs); tests/test_members.py checks the batched members by default; keeps the default suite under 15 min
 def test_batched_ensemble_gives_the_serial_values_and_derivatives(ensembles):
     """The same point with its members batched into one program (jaxsusp.members; for a
     GPU): pre-shear, window values and forward-mode Jacobians equal the serial members."""
@@ -325,6 +326,7 @@ def test_rheometer_targets_bad_input(kwargs, match):
         sf.rheometer_targets(_one_curve(), kwargs["sigma_c_ref"], kwargs["points"])
 
 
+@pytest.mark.slow  # about 45 s; test_round_trip_recovers_lc_within_its_error runs the same fit by default; keeps the default suite under 15 min
 def test_simulation_fit_to_a_rheometer_point_returns_sigma_c_and_lc_in_si():
     """End to end in SI units, common random numbers: the 'measured' viscosity at 32 Pa is
     the simulator's own window value at Sigma_c = 3 Pa (lc_ratio 1.5 over Sigma_c,ref = 2 Pa,
