@@ -200,10 +200,16 @@ class Campaign:
                     base_d.update(control="stress", reduced_stress=values[0])
             else:
                 base_d[axis] = values[0]
+        if step_tol is not None and base_d.get("step_tol", step_tol) != step_tol:
+            raise CampaignError(f"[campaign] step_tol = {step_tol:g} and [scene] step_tol = {base_d['step_tol']:g}: "
+                                "give it once")
+        if step_tol is not None:
+            base_d["step_tol"] = step_tol  # the task scenes carry it, so their run files resume with it
         try:
             base = Scene.from_dict({**base_d, "strain": strain, "seed": seed})
         except ValueError as err:
             raise CampaignError(f"[scene]: {err}") from None
+        step_tol = base.step_tol
 
         camp = cls(base, tuple(axes), members, strain, target, max_strain, min_transient, seed, step_tol, name)
         camp.tasks()  # every scene validated now

@@ -42,6 +42,9 @@ def build_run_parser(prog: str = "jaxsusp run") -> argparse.ArgumentParser:
     ap.add_argument("scene", help="scene TOML file (see examples/)")
     ap.add_argument("--out", required=True, help="HDF5 run file to write")
     ap.add_argument("--strain", type=float, default=None, help="total strain (default: the scene's)")
+    ap.add_argument("--step-tol", type=float, default=None, metavar="TOL",
+                    help="error-controlled step: each step's error at most TOL of the shear stress, e.g. 0.01 "
+                    "(Scene.step_tol; default: the scene's, else the step rules)")
     ap.add_argument("--resume", action="store_true", help="continue --out from its last checkpoint")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -77,6 +80,11 @@ def _check_args(args):
         raise ValueError(f"cannot read scene file {args.scene}: {e.strerror or e}") from None
     except ValueError as e:
         raise ValueError(f"{args.scene}: {e}") from None
+    if args.step_tol is not None:
+        try:
+            scene = scene.replace(step_tol=args.step_tol)
+        except ValueError as e:
+            raise ValueError(f"--step-tol {args.step_tol!r}: {e}") from None
     d_out = float(scene.protocol.output_every)
     strain = args.strain
     notes = []

@@ -108,8 +108,9 @@ class Structure:
     box_length (a1), hr (roughness, a1: the asperity range 2 hr sizes the
     neighbour list without lubrication), the physics flags, the resolved
     lubrication cut-off, control ("rate" or "stress"), integrator, dt (fixed
-    step in strain, or None), rtol/atol (adaptive), friction_kind (the kind of
-    the friction law: its pytree structure; None without a law).
+    step in strain, or None), step_tol (error-controlled implicit step, or
+    None), rtol/atol (adaptive), friction_kind (the kind of the friction law:
+    its pytree structure; None without a law).
     """
 
     n_small: int
@@ -128,6 +129,7 @@ class Structure:
     rtol: float
     atol: float
     friction_kind: str | None
+    step_tol: float | None = None
 
     @property
     def n_particles(self) -> int:
@@ -188,6 +190,14 @@ class Scene:
         linearised backward Euler, stable at any stiffness), "euler" (explicit,
         step bounded by the contact stiffness) or "adaptive" (diffrax Tsit5).
       dt: fixed step in strain units; None = automatic from the stiffness bound.
+      step_tol: None (default: the automatic step's rules), or the tolerance of
+        the error-controlled implicit step
+        (docs/numerics.md "Error-controlled step"): each step's defect against the contact law and the squeeze
+        resistance is held at step_tol of the shear stress. 0.01 keeps eta of
+        the Brizmer law within 1 % of a converged step at Gamma 0.01-100 (the
+        rules: -1 to -5 %), at 2.4-3.7x the steps; constant mu at Gamma 0.01
+        needs 0.003. Implicit integrator only, not with a fixed dt. Each value
+        compiles its own program.
       rtol, atol: tolerances of the adaptive integrator.
       strain: total strain of the run.
       output_every, checkpoint_every, snapshot_every: intervals in strain.
@@ -215,6 +225,7 @@ class Scene:
     lubrication_cutoff: float | None = None
     integrator: str = "implicit"
     dt: float | None = None
+    step_tol: float | None = None
     rtol: float = 1e-4
     atol: float = 1e-8
     strain: float = 1.0
@@ -234,7 +245,7 @@ class Scene:
                      "rtol", "atol", "strain", "output_every",
                      "checkpoint_every", "snapshot_every"):
             set_(name, _as_float(name, getattr(self, name)))
-        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt", "lubrication_cutoff"):
+        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt", "step_tol", "lubrication_cutoff"):
             value = getattr(self, name)
             set_(name, None if value is None else _as_float(name, value))
         for name in ("lubrication", "contact", "friction", "far_field"):
@@ -318,6 +329,16 @@ class Scene:
                 raise ValueError(f"Scene.dt = {self.dt} must be > 0 (or omitted: automatic)")
             if self.dt > self.output_every:
                 raise ValueError(f"Scene.dt = {self.dt} exceeds output_every = {self.output_every}")
+        if self.step_tol is not None:
+            if not 0.0 < self.step_tol < 1.0:
+                raise ValueError(f"Scene.step_tol = {self.step_tol} must lie in (0, 1): the step's error as a "
+                                 "fraction of the shear stress (e.g. 0.01), or omitted (the step rules)")
+            if self.integrator != "implicit":
+                raise ValueError(f"Scene.step_tol is the implicit integrator's error control; "
+                                 f"integrator = {self.integrator!r} (omit step_tol, or use 'implicit')")
+            if self.dt is not None:
+                raise ValueError(f"Scene.step_tol = {self.step_tol} and Scene.dt = {self.dt}: a fixed step "
+                                 "has no error control; give one of them")
         if not 0 <= self.seed < 2**63:
             raise ValueError(f"Scene.seed = {self.seed} must lie in [0, 2^63)")
 
@@ -390,7 +411,7 @@ class Scene:
             friction=self.friction, far_field=self.far_field,
             lubrication_cutoff=self.resolved_lubrication_cutoff, control=self.control,
             integrator=self.integrator, dt=self.dt, rtol=self.rtol, atol=self.atol,
-            friction_kind=None if self.mu is None else self.mu[0])
+            friction_kind=None if self.mu is None else self.mu[0], step_tol=self.step_tol)
 
     @property
     def protocol(self) -> Protocol:

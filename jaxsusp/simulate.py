@@ -118,13 +118,20 @@ def make_simulation(
       dt_safety, max_strain_step, gap_fraction, compression_fraction,
         compression_force_fraction, accept_fraction, max_rejections, max_steps,
         step_tol: the automatic step (jaxsusp.step_control.StepSettings, where each is
-        documented with the measurements behind its default).
+        documented with the measurements behind its default). ``step_tol`` None
+        takes the scene's (Scene.step_tol); a value given here overrides it.
     """
     structure = scene.structure
+    if step_tol is None:
+        step_tol = structure.step_tol
+    elif structure.dt is not None or structure.integrator != "implicit":
+        raise ValueError(f"make_simulation(step_tol={step_tol}): the error control is the implicit integrator's "
+                         f"with the automatic step (this scene: integrator {structure.integrator!r}, dt {structure.dt})")
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
-    core = _compiled(structure, solve, step)
+    # The key holds the tolerance in use, given here or by the scene: one program for both.
+    core = _compiled(dataclasses.replace(structure, step_tol=step_tol), solve, step)
     # First-step rate estimate under stress control: Einstein's viscosity.
     rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if structure.control == "stress" else 1.0
     init = functools.partial(core.init, rate0=rate0)

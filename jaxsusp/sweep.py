@@ -91,18 +91,15 @@ def run_task(task: Task, campaign: Campaign, runs_dir: str) -> TaskOutcome:
     path = os.path.join(runs_dir, task.name + ".h5")
     failed = os.path.join(runs_dir, task.name + ".failed")
     d_out = task.scene.output_every
-    ran, sim = False, None
+    ran = False
     while True:
         ts, complete = read_task(path)
         reached = float(ts["strain"][-1]) if ts is not None else 0.0
         target, done, _ = plan(ts, complete, campaign, d_out)
         if done:
             break
-        if sim is None and campaign.step_tol is not None:
-            sim = runner.runner_simulation(task.scene, step_tol=campaign.step_tol)
-        try:
-            runner.run(task.scene, strain=target, out=path, resume=os.path.exists(path), progress=False,
-                       simulation=sim)
+        try:  # the task scene carries the campaign's step_tol (Scene.step_tol)
+            runner.run(task.scene, strain=target, out=path, resume=os.path.exists(path), progress=False)
         except runner.SimulationError as err:
             with open(failed, "w") as fh:
                 fh.write(f"{type(err).__name__}: {err}\n")

@@ -84,6 +84,13 @@ def test_expansion_names_seeds_and_laws(tmp_path):
                                          "s.toml"))
     assert [(t.scene.control, t.scene.reduced_shear_rate) for t in stress.tasks()] == [("stress", None)] * 8
     assert Campaign.from_record(c.record()).record() == c.record()
+    # The error-controlled step: given in [campaign] or in [scene], every task scene carries it.
+    for text in (TINY.replace("seed = 1000", "seed = 1000\nstep_tol = 0.01"),
+                 TINY.replace("n_particles = 20", "n_particles = 20\nstep_tol = 0.01")):
+        tol = Campaign.from_toml(_write(tmp_path, text, "tol.toml"))
+        assert tol.step_tol == 0.01 and {t.scene.step_tol for t in tol.tasks()} == {0.01}
+        assert Campaign.from_record(tol.record()).record() == tol.record()
+    assert {t.scene.step_tol for t in tasks} == {None}
 
 
 @pytest.mark.parametrize("change, message", [
@@ -100,8 +107,15 @@ def test_expansion_names_seeds_and_laws(tmp_path):
     (("[axes]", "[axis]"), "unknown table(s) ['axis']"),
     (("phi = [0.3, 0.35]", "reduced_shear_rate = [1.0]\nreduced_stress = [1.0]"), "not both"),
     (("n_particles = 20", "n_particles = 20\nseed = 3"), "seed is set by [campaign]"),
+    (("seed = 1000", "seed = 1000\nstep_tol = 0.01"), None),
+    (("n_particles = 20", "n_particles = 20\nstep_tol = 2.0"), "Scene.step_tol = 2.0 must lie in (0, 1)"),
 ])
 def test_bad_campaign_files_are_refused_by_name(tmp_path, change, message):
+    if message is None:  # step_tol twice, and not the same: the two changes together
+        text = TINY.replace(*change).replace("n_particles = 20", "n_particles = 20\nstep_tol = 0.02")
+        with pytest.raises(CampaignError, match="give it once"):
+            Campaign.from_toml(_write(tmp_path, text))
+        return
     with pytest.raises(CampaignError) as err:
         Campaign.from_toml(_write(tmp_path, TINY.replace(*change)))
     assert message in str(err.value) and "c.toml" in str(err.value)

@@ -292,6 +292,14 @@ def test_cli_bad_strain(scene_toml, tmp_path, capsys, strain, text):
     assert len(err.strip().splitlines()) == 1 and wall < 5 and not out.exists()
 
 
+@pytest.mark.parametrize("tol, text", [("0", "must lie in (0, 1)"), ("nan", "must be finite"), ("3", "must lie in (0, 1)")])
+def test_cli_bad_step_tol(scene_toml, tmp_path, capsys, tol, text):
+    out = tmp_path / "t.h5"
+    rc, err, wall = _cli([scene_toml, "--out", str(out), "--step-tol", tol, "--no-progress"], capsys)
+    assert rc == 2 and text in err and "--step-tol" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and wall < 5 and not out.exists()
+
+
 def test_cli_bad_paths(scene_toml, tmp_path, capsys):
     cases = [
         ([str(tmp_path / "missing.toml"), "--out", str(tmp_path / "a.h5")], "does not exist"),

@@ -180,6 +180,11 @@ def test_hashable_frozen_and_static_under_jit():
     (dict(integrator="rk4"), "integrator"),
     (dict(dt=0.0), "dt"),
     (dict(dt=0.1, output_every=0.01), "dt"),
+    (dict(step_tol=0.0), "step_tol"),
+    (dict(step_tol=1.5), "step_tol"),
+    (dict(step_tol=float("nan")), "step_tol"),
+    (dict(step_tol=0.01, dt=1e-4), "fixed step has no error control"),
+    (dict(step_tol=0.01, integrator="euler"), "implicit integrator"),
     (dict(strain=-1.0), "strain"),
     (dict(output_every=2.0, strain=1.0), "output_every"),
     (dict(seed=-1), "seed"),
@@ -204,6 +209,7 @@ def test_friction_off_needs_no_mu():
          far_field=True, integrator="adaptive", mu=float("inf")),
     dict(phi=0.4, n_particles=None, box_length=11.37, size_ratio=1.2, small_fraction=0.3,
          hr=1e-2 / 3.0, seed=12345),
+    dict(step_tol=0.01),
 ])
 def test_toml_and_dict_round_trip(kw, tmp_path):
     s = make(**kw)
@@ -268,3 +274,12 @@ def test_lubrication_cutoff_default_follows_the_far_field_switch():
     # The far-field default widens the pair reach: a box fine at 0.5 can be too small.
     with pytest.raises(ValueError, match="box_length"):
         Scene(0.3, n_particles=20, mu=("constant", 0.5), reduced_shear_rate=1.0, far_field=True)
+
+
+def test_step_tol_is_part_of_the_structure():
+    """The error control compiles its own program: its tolerance is in the key."""
+    a = make()
+    b = a.replace(step_tol=0.01)
+    assert a.structure.step_tol is None and b.structure.step_tol == 0.01
+    assert a.structure != b.structure and b.structure == a.replace(step_tol=0.01).structure
+    assert b.replace(step_tol=None).structure == a.structure

@@ -11,6 +11,7 @@ import pytest
 from jaxsusp import runner as _runner
 from jaxsusp.neighbours import advance_until
 from jaxsusp.packing import random_packing
+from jaxsusp.runfile import RunFile
 from jaxsusp.scene import Scene
 from jaxsusp.simulate import make_simulation
 
@@ -105,6 +106,27 @@ def test_proposed_step_survives_a_checkpoint(sheared):
     # A checkpoint written before the field existed resumes with none proposed.
     arrays.pop("dt_next")
     assert jnp.isinf(_runner.state_from_arrays(sim, arrays, attrs).dt_next)
+
+
+def test_scene_step_tol_is_the_same_simulation_and_survives_the_run_file(sheared, tmp_path):
+    """Scene.step_tol = 0.02 builds the program make_simulation(step_tol=0.02) builds (no
+    second compilation); a run written with it records it, and resumes with it."""
+    scene, st = sheared
+    with_tol = scene.replace(step_tol=0.02)
+    sim = make_simulation(with_tol)
+    assert sim.advance is make_simulation(scene, step_tol=0.02).advance
+    assert sim.step_settings.step_tol == 0.02 and make_simulation(scene).step_settings.step_tol is None
+    with pytest.raises(ValueError, match="automatic step"):
+        make_simulation(scene.replace(dt=1e-4), step_tol=0.02)
+    out = str(tmp_path / "run.h5")
+    short = with_tol.replace(strain=0.02, output_every=0.01)
+    _runner.run(short, out=out, progress=False)
+    _runner.run(short.replace(strain=0.03), out=out, resume=True, progress=False)
+    with RunFile.open(out) as run:
+        assert run.scene.step_tol == 0.02
+        assert abs(float(run.read_timeseries()["strain"][-1]) - 0.03) < 1e-9
+    with pytest.raises(ValueError, match="step_tol"):
+        _runner.run(short.replace(strain=0.04, step_tol=None), out=out, resume=True, progress=False)
 
 
 def test_defect_parts_vanish_with_the_step_and_are_first_order(sheared):
