@@ -157,18 +157,26 @@ def task_rows(campaign: Campaign, runs_dir: str, tasks: list[Task] | None = None
 
     status: "done" (finished: the extension rule asks for nothing more), "to
     extend" (on its way to the strain the rule asked for), "partial" (on its
-    way to the campaign's strain), "pending" (no run file) or "failed"
-    (``<task>.failed`` beside the run file, its first line in flags)."""
+    way to the campaign's strain), "pending" (no run file), "running" (a sweep
+    has the run file open for writing: not read) or "failed" (``<task>.failed``
+    beside the run file, its first line in flags)."""
     rows = []
     for task in tasks if tasks is not None else campaign.tasks():
         path = os.path.join(runs_dir, task.name + ".h5")
         row = {"task": task.name, "point": task.point, "member": task.member, "seed": task.scene.seed}
         row.update(_scene_columns(task))
-        ts, complete = read_task(path)
+        try:
+            ts, complete = read_task(path)
+        except BlockingIOError:  # a sweep holds the file open for writing (HDF5's file lock)
+            ts, complete, busy = None, False, True
+        else:
+            busy = False
         target, done, a = plan(ts, complete, campaign, task.scene.output_every)
         failed = os.path.join(runs_dir, task.name + ".failed")
         flags = ""
-        if os.path.exists(failed):
+        if busy:
+            status, flags, target = "running", "being written by a sweep: its strain shows once it closes", math.nan
+        elif os.path.exists(failed):
             with open(failed) as fh:
                 status, flags = "failed", fh.read().strip().splitlines()[0]
         elif done:

@@ -378,3 +378,27 @@ def test_calibrate_command_on_a_campaign_directory(serial_campaign, tmp_path, ca
     assert code == 2 and "stress scale" in captured.out + captured.err and not prior.exists()
     assert jaxsusp_main(["calibrate", str(tmp_path), "--out", str(prior)]) == 2
     assert "not a campaign directory" in capsys.readouterr().err
+
+
+def test_a_run_file_open_for_writing_is_listed_as_running(tmp_path):
+    """--list / --tables while a sweep writes: HDF5's file lock refuses a reader; the task
+    is shown as running (not a traceback, nothing read half-written)."""
+    from jaxsusp.campaign_table import task_rows
+
+    c = Campaign.from_toml(_write(tmp_path, TINY))
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    name = c.tasks()[0].name
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time, h5py
+        f = h5py.File({str(runs / (name + '.h5'))!r}, "w")
+        print("open", flush=True)
+        sys.stdin.read()
+    """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        rows = {r["task"]: r for r in task_rows(c, str(runs))}
+    finally:
+        holder.communicate("")
+    assert rows[name]["status"] == "running" and "being written" in rows[name]["flags"]
+    assert {r["status"] for t, r in rows.items() if t != name} == {"pending"}
