@@ -60,10 +60,6 @@ def methods(args):
     out += [(f"fixed dt {dt:g}", dict(dt=dt), {}) for dt in args.fixed_dts]
     out += [("automatic (rules)", {}, {})]
     out += [(f"step_tol {tol:g}", {}, dict(step_tol=tol)) for tol in args.step_tols]
-    out += [(f"step_tol {tol:g} (stress)", {}, dict(step_tol=tol, step_error_measure="stress"))
-            for tol in args.stress_tols]
-    out += [(f"step_tol {tol:g} (stress, sliding)", {}, dict(step_tol=tol, step_error_measure="stress_sliding"))
-            for tol in args.stress_sliding_tols]
     return out
 
 
@@ -160,10 +156,6 @@ def main():
     ap.add_argument("--preshear", type=float, default=0.5)
     ap.add_argument("--window", type=float, default=0.25)
     ap.add_argument("--step-tols", type=float, nargs="*", default=[])
-    ap.add_argument("--stress-tols", type=float, nargs="*", default=[],
-                    help="step_tol with the signed shear-stress error measure (StepSettings.error_measure 'stress')")
-    ap.add_argument("--stress-sliding-tols", type=float, nargs="*", default=[],
-                    help="the same with the sliding contacts' re-stick counted ('stress_sliding')")
     ap.add_argument("--fixed-dts", type=float, nargs="*", default=[2.5e-4, 6.25e-5])
     ap.add_argument("--ref-dt", type=float, default=1.6e-5)
     ap.add_argument("--cg-tol", type=float, default=1e-6)

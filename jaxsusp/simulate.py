@@ -102,7 +102,6 @@ def make_simulation(
     preconditioner: str = "block_jacobi",
     cluster_rounds: int = 2,
     step_tol: float | None = None,
-    step_error_measure: str = "bound",
 ):
     """Build the pure functions of a scene.
 
@@ -130,8 +129,7 @@ def make_simulation(
                          f"with the automatic step (this scene: integrator {structure.integrator!r}, dt {structure.dt})")
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
-                            compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol,
-                            error_measure=step_error_measure)
+                            compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     # The key holds the tolerance in use, given here or by the scene: one program for both.
     core = _compiled(dataclasses.replace(structure, step_tol=step_tol), solve, step)
     # First-step rate estimate under stress control: Einstein's viscosity.

@@ -86,7 +86,6 @@ class StepSettings:
     error_reject_factor: float = 2.0
     min_factor: float = 0.2
     max_factor: float = 2.0
-    error_measure: str = "bound"
 
 
 class StepControl(NamedTuple):
@@ -192,11 +191,8 @@ def make_step_control(settings: StepSettings, *, fixed_dt, contact: bool, fricti
         factor = s.accept_fraction / s.gap_fraction
         controlled = s.step_tol is not None and contact
 
-        key = {"bound": "step_error", "stress": "step_error_stress", "stress_sliding": "step_error_stress_sliding"}[
-            s.error_measure]
-
         def error_ratio(ev):
-            return ev.info[key] / s.step_tol if controlled else jnp.zeros(())
+            return ev.info["step_error"] / s.step_tol if controlled else jnp.zeros(())
 
         def cond(c):
             _, _, k, ok = c

@@ -323,15 +323,6 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             d_end = jnp.where(closed_end, delta_end, 0.0)
             fn_law = jnp.where(closed_end, _law.normal_force(d_end, p.lc, p.delta_c, p.hr, p.nu), 0.0)
             parts = dict(normal=rel(jnp.abs(fn_law - cf_lin.fn)))
-
-            def signed_shear(dfn, dft):
-                """The xy stress of force changes dfn (along -n, like Fn) and dft, over |eta gammadot|."""
-                m = -dfn * 0.5 * (geom.r[:, 0] * geom.n[:, 1] + geom.r[:, 1] * geom.n[:, 0])
-                if dft is not None:
-                    m = m + 0.5 * (geom.r[:, 0] * dft[:, 1] + geom.r[:, 1] * dft[:, 0])
-                return jnp.where(scale > 0, jnp.sum(m) / volume / jnp.where(scale > 0, scale, 1.0), 0.0)
-
-            dfn_signed, dft_signed, dft_sliding = fn_law - cf_lin.fn, None, None
             if has_friction:
                 u_t = _cf.contact_velocity(geom, v, g)
                 y_end = jnp.where(cf.closed[:, None], cf.y, 0.0) + dt * u_t
@@ -344,19 +335,12 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
                 d_t = norm(jnp.where(cf.sliding[:, None] & closed_end[:, None], pinned, ft_law) - cf_lin.ft)
                 parts["tangential"] = rel(d_t)
                 parts["sliding"] = rel(jnp.where(cf.sliding, norm(ft_law - cf_lin.ft), 0.0))
-                dft_signed = jnp.where(cf.sliding[:, None] & closed_end[:, None], pinned, ft_law) - cf_lin.ft
-                dft_sliding = ft_law - cf_lin.ft
             if lub:
                 change = (_cf.squeeze_resistance(geom, geom.gap - dt * w, p.hr)
                           - _cf.squeeze_resistance(geom, geom.gap, p.hr))
                 real = geom.mask & (geom.i != geom.j)
                 parts["squeeze"] = rel(jnp.where(real, jnp.abs(change * w), 0.0))
-                # The squeeze force resists the approach along -n, as Fn does.
-                dfn_signed = dfn_signed + jnp.where(real, change * w, 0.0)
-            # Signed: the error of the shear stress itself (errors of either sign cancel).
-            parts["stress"] = jnp.abs(signed_shear(dfn_signed, dft_signed))
-            parts["stress_sliding"] = jnp.abs(signed_shear(dfn_signed, dft_sliding))
-            error = sum(v_ for k_, v_ in parts.items() if k_ in ("normal", "tangential", "squeeze"))
+            error = sum(v_ for k_, v_ in parts.items() if k_ != "sliding")
             return error, parts
 
         def contact_shear(v, g, with_forces):
