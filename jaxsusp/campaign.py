@@ -97,9 +97,9 @@ class Campaign:
 
     base: the base Scene; axes: ((name, (values...)), ...) in file order, mu
     values as friction-law specs; members, strain, target_error (None: no
-    target), max_strain, min_transient, seed, name: as in ``[campaign]``;
-    step_tol: the tolerance of the error-controlled step
-    (:func:`jaxsusp.make_simulation`, docs/numerics.md), or None (the step rules).
+    target), max_strain, min_transient, seed, name: as in ``[campaign]``.
+    A ``step_tol`` of ``[campaign]`` is put in the base scene (Scene.step_tol),
+    so every task scene carries it.
     """
 
     base: Scene
@@ -110,8 +110,12 @@ class Campaign:
     max_strain: float
     min_transient: float
     seed: int
-    step_tol: float | None = None
     name: str = ""
+
+    @property
+    def step_tol(self) -> float | None:
+        """The tolerance of the error-controlled step (Scene.step_tol, docs/numerics.md), or None."""
+        return self.base.step_tol
 
     # ------------------------------------------------------------- parsing
     @classmethod
@@ -200,18 +204,16 @@ class Campaign:
                     base_d.update(control="stress", reduced_stress=values[0])
             else:
                 base_d[axis] = values[0]
-        if step_tol is not None and base_d.get("step_tol", step_tol) != step_tol:
+        # The task scenes carry step_tol, so their run files resume with it.
+        if step_tol is not None and base_d.setdefault("step_tol", step_tol) != step_tol:
             raise CampaignError(f"[campaign] step_tol = {step_tol:g} and [scene] step_tol = {base_d['step_tol']:g}: "
                                 "give it once")
-        if step_tol is not None:
-            base_d["step_tol"] = step_tol  # the task scenes carry it, so their run files resume with it
         try:
             base = Scene.from_dict({**base_d, "strain": strain, "seed": seed})
         except ValueError as err:
             raise CampaignError(f"[scene]: {err}") from None
-        step_tol = base.step_tol
 
-        camp = cls(base, tuple(axes), members, strain, target, max_strain, min_transient, seed, step_tol, name)
+        camp = cls(base, tuple(axes), members, strain, target, max_strain, min_transient, seed, name)
         camp.tasks()  # every scene validated now
         return camp
 

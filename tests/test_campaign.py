@@ -107,18 +107,19 @@ def test_expansion_names_seeds_and_laws(tmp_path):
     (("[axes]", "[axis]"), "unknown table(s) ['axis']"),
     (("phi = [0.3, 0.35]", "reduced_shear_rate = [1.0]\nreduced_stress = [1.0]"), "not both"),
     (("n_particles = 20", "n_particles = 20\nseed = 3"), "seed is set by [campaign]"),
-    (("seed = 1000", "seed = 1000\nstep_tol = 0.01"), None),
     (("n_particles = 20", "n_particles = 20\nstep_tol = 2.0"), "Scene.step_tol = 2.0 must lie in (0, 1)"),
 ])
 def test_bad_campaign_files_are_refused_by_name(tmp_path, change, message):
-    if message is None:  # step_tol twice, and not the same: the two changes together
-        text = TINY.replace(*change).replace("n_particles = 20", "n_particles = 20\nstep_tol = 0.02")
-        with pytest.raises(CampaignError, match="give it once"):
-            Campaign.from_toml(_write(tmp_path, text))
-        return
     with pytest.raises(CampaignError) as err:
         Campaign.from_toml(_write(tmp_path, TINY.replace(*change)))
     assert message in str(err.value) and "c.toml" in str(err.value)
+
+
+def test_step_tol_given_twice_and_not_the_same_is_refused(tmp_path):
+    text = (TINY.replace("seed = 1000", "seed = 1000\nstep_tol = 0.01")
+            .replace("n_particles = 20", "n_particles = 20\nstep_tol = 0.02"))
+    with pytest.raises(CampaignError, match="give it once"):
+        Campaign.from_toml(_write(tmp_path, text))
 
 
 @pytest.mark.parametrize("name", sorted(p for p in os.listdir(os.path.join(os.path.dirname(__file__), "..", "examples"))
