@@ -416,7 +416,7 @@ def far_field_model(
                 z_v, its = near_precondition(drag * r_v), jnp.zeros((), jnp.int32)
             else:
                 z_v, info = _solve.pcg(near_apply, drag * r_v, near_precondition,
-                                       tol=precondition_tol, maxiter=precondition_maxiter)
+                                       tol=precondition_tol, maxiter=precondition_maxiter, true_residual=False)
                 its = info.iterations
             # counts: (near-field PCG iterations, coarse-grid FFT round trips)
             return join(z_v, einstein_scale[:, None, None] * project(r_s)), jnp.stack([its, jnp.zeros_like(its)])

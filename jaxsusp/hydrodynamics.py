@@ -25,7 +25,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["E_HAT", "OMEGA_HAT", "NearField", "NearFieldModel", "near_field_model"]
+__all__ = ["E_HAT", "OMEGA_HAT", "NearField", "NearFieldModel", "SplitOperator", "near_field_model"]
 
 #: Rate of strain of unit simple shear u = y e_x.
 E_HAT = jnp.array([[0.0, 0.5, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
@@ -51,6 +51,25 @@ class NearField(NamedTuple):
     se: jax.Array
 
 
+class SplitOperator(NamedTuple):
+    """R_FU of one configuration laid out for repeated products (the solver's form).
+
+    diag: (N, 6, 6) each particle's own block (drag plus every pair's self
+      blocks, the block-Jacobi blocks); i, j: (P,) pair particle indices (None
+      without pairs); upper: (P, 6, 6) the (i, j) block; lower: (P, 6, 6) the
+      (j, i) block. A product is then one (N, 6, 6) and two (P, 6, 6) batched
+      products: half the work of the pairs' (P, 12, 12) blocks, whose self
+      blocks are summed into ``diag`` once per solve (measured: ~0.8x the time
+      of the pair form per product, benchmarks/farfield_cost.py).
+    """
+
+    diag: jax.Array
+    i: jax.Array | None
+    j: jax.Array | None
+    upper: jax.Array | None
+    lower: jax.Array | None
+
+
 @dataclasses.dataclass(frozen=True)
 class NearFieldModel:
     """Resistance operator of one scene (static closures; see near_field_model)."""
@@ -58,6 +77,8 @@ class NearFieldModel:
     assemble: Callable
     apply: Callable
     diagonal_blocks: Callable
+    split: Callable
+    apply_split: Callable
     dense: Callable
     shear_forcing: Callable
     stresslets: Callable
@@ -81,6 +102,10 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         assemble(geom) -> NearField | None
         apply(nf, V) -> R_FU V, (N, 6)
         diagonal_blocks(nf) -> (N, 6, 6) blocks for the preconditioner
+        split(nf, diag=None) -> SplitOperator (diag: diagonal_blocks(nf), if
+          the caller has it)
+        apply_split(op, V) -> R_FU V from a SplitOperator (the same product
+          as apply, cheaper when repeated)
         dense(nf) -> (6N, 6N) R_FU (direct solves of small systems)
         shear_forcing(nf) -> R_FE : E_hat, (N, 6)
         stresslets(nf, V, gammadot) -> S_h, (N, 3, 3)
@@ -134,6 +159,19 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
             return diag
         return diag.at[nf.i].add(nf.fu[:, :6, :6]).at[nf.j].add(nf.fu[:, 6:, 6:])
 
+    def split(nf, diag=None):
+        diag = diagonal_blocks(nf) if diag is None else diag
+        if nf is None:
+            return SplitOperator(diag, None, None, None, None)
+        return SplitOperator(diag, nf.i, nf.j, nf.fu[:, :6, 6:], nf.fu[:, 6:, :6])
+
+    def apply_split(op, V):
+        out = jnp.einsum("nab,nb->na", op.diag, V)
+        if op.i is None:
+            return out
+        return (out.at[op.i].add(jnp.einsum("pab,pb->pa", op.upper, V[op.j]))
+                .at[op.j].add(jnp.einsum("pab,pb->pa", op.lower, V[op.i])))
+
     def dense(nf):
         """R_FU as a dense (6N, 6N) matrix (direct solves of small systems)."""
         m = jnp.diag(drag.reshape(-1))
@@ -154,4 +192,5 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         sp = -jnp.einsum("pqcdl,pl->pqcd", nf.su, _gather(nf, V)) + gammadot * nf.se
         return s.at[nf.i].add(sp[:, 0]).at[nf.j].add(sp[:, 1])
 
-    return NearFieldModel(assemble, apply, diagonal_blocks, dense, shear_forcing, stresslets, lubrication)
+    return NearFieldModel(assemble, apply, diagonal_blocks, split, apply_split, dense, shear_forcing, stresslets,
+                          lubrication)

@@ -40,6 +40,7 @@ def pcg(
     x0: jax.Array | None = None,
     tol: float = 1e-8,
     maxiter: int = 500,
+    true_residual: bool = True,
 ):
     """Solve A x = b for symmetric positive-definite A, matrix-free.
 
@@ -47,9 +48,13 @@ def pcg(
       apply_a: x -> A x (same shape as b).
       b: right-hand side, any shape.
       precondition: r -> M^-1 r, M symmetric positive definite.
-      x0: initial guess (warm start from the previous step is cheap and good).
+      x0: initial guess (warm start from the previous step is cheap and good);
+        None: zero, with no product for its residual.
       tol: relative residual target.
       maxiter: iteration cap (static).
+      true_residual: report |b - A x| recomputed at the end (one product more);
+        False: the recursive residual, for short inner solves (a
+        preconditioner) where a product is a large share of the cost.
     Returns:
       (x, SolveInfo).
     """
@@ -57,7 +62,7 @@ def pcg(
     b_norm = jnp.sqrt(_dot(b, b))
     # A zero right-hand side has the zero solution; keep the ratio finite.
     scale = jnp.where(b_norm > 0, b_norm, 1.0)
-    r = b - apply_a(x)
+    r = b if x0 is None else b - apply_a(x)
     z = precondition(r)
     p = z
     rz = _dot(r, z)
@@ -80,8 +85,10 @@ def pcg(
         return k + 1, x, r, z, p, rz_new
 
     k, x, r, _, _, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, z, p, rz))
-    # True residual (recomputed: the recursive one drifts in long solves).
-    res = jnp.sqrt(_dot(b - apply_a(x), b - apply_a(x))) / scale
+    if true_residual:
+        # Recomputed: the recursive residual drifts in long solves.
+        r = b - apply_a(x)
+    res = jnp.sqrt(_dot(r, r)) / scale
     res = jnp.where(b_norm > 0, res, 0.0)
     return x, SolveInfo(k, res, res <= 10 * tol)
 

@@ -115,12 +115,13 @@ class FlowSolver(NamedTuple):
 def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_dense, settings: SolveSettings):
     """CG on the near-field operator ``op`` (drag + lubrication [+ dt springs]).
 
-    nf: the lubrication blocks (stresslets come from them); precond: block
-    Jacobi of ``op``; iterative_needed: False where ``op`` is the diagonal drag
+    nf: the lubrication blocks (stresslets come from them); op: the operator
+    as a hydrodynamics.SplitOperator; precond: block Jacobi of ``op``;
+    iterative_needed: False where ``op`` is the diagonal drag
     (the preconditioner is then the exact inverse); direct_dense: None or a
     function returning the dense matrix for the Cholesky fallback.
     """
-    apply = lambda v: hydro.apply(op, v)  # noqa: E731
+    apply = lambda v: hydro.apply_split(op, v)  # noqa: E731
     never = jnp.zeros((), bool)
 
     def velocities(b, x0):
@@ -146,8 +147,8 @@ def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_
 
 def far_field_solver(ff, hydro, nf, x_cart, offset, op, precond):
     """GMRES on the FCM far field coupled with the near-field correction (jaxsusp.farfield):
-    (I + M R_corr) V = M b + V_shear, R_corr = ``op`` minus drag."""
-    apply = lambda v: hydro.apply(op, v)  # noqa: E731
+    (I + M R_corr) V = M b + V_shear, R_corr = ``op`` (a hydrodynamics.SplitOperator) minus drag."""
+    apply = lambda v: hydro.apply_split(op, v)  # noqa: E731
 
     def solve(b, g, x0, s0=None):
         sol = ff.solve(x_cart, offset, apply, precond, b, g, x0, s0)
@@ -274,6 +275,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             precond = _clusters.cluster_block_jacobi(diag, op.i, op.j, op.fu, rounds=settings.cluster_rounds)
         else:
             precond = _solve.block_jacobi(diag)
+        split_op = hydro.split(op, diag)
         f_shear = hydro.shear_forcing(nf)
 
         def effective(cf_, v, g):
@@ -350,10 +352,10 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
 
         if ff is not None:
             x_cart = _nb.to_cartesian(state.u, L, state.offset)
-            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, op, precond)
+            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, split_op, precond)
         else:
             dense = (lambda: hydro.dense(op)) if use_direct else None
-            solver = near_field_solver(hydro, nf, op, precond, iterative_needed=lub or implicit,
+            solver = near_field_solver(hydro, nf, split_op, precond, iterative_needed=lub or implicit,
                                        direct_dense=dense, settings=settings)
         v, s_h, gammadot, sols = solve_flow(
             solver, f_shear + affine, f_c, p, stress_control=stress_control, volume=volume,
