@@ -274,15 +274,22 @@ def jax_solves(scene, sim, st):
     return rows
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--strain", type=float, default=2.0)
-    args = ap.parse_args()
+def lfdem_state(strain):
+    """(scene, sim, state): the LF-DEM scene (N = 200, phi 0.45, mu 1, Gamma 1, cg_tol 1e-6)
+    sheared ``strain`` from its random packing."""
     scene = Scene(phi=0.45, n_particles=200, mu=("constant", 1.0), reduced_shear_rate=1.0)
     x, _ = random_packing(scene)
     sim = make_simulation(scene, cg_tol=1e-6)
     st = sim.init(x / scene.box_length)
-    _, st, _ = _nb.advance_until(sim, st, sim.params, args.strain)
+    _, st, _ = _nb.advance_until(sim, st, sim.params, strain)
+    return scene, sim, st
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--strain", type=float, default=2.0)
+    args = ap.parse_args()
+    scene, sim, st = lfdem_state(args.strain)
     res = study(operator_at(scene, sim, st))
     res["jax"] = jax_solves(scene, sim, st)
     sp_ = res["spectrum"]

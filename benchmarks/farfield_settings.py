@@ -1,0 +1,117 @@
+"""The far-field solve's settings against its cost, at fixed states, interleaved.
+
+One far-field velocity solve (sim.evaluate, jitted) at the same state for each
+setting of jaxsusp.farfield.far_field_model (coarse iterations, coarse grid,
+coarse window tolerance, the inner near-field PCG's tolerance and cap), and the
+near-field solve of the same state; all compiled first, then timed in turns
+(--rounds rounds, best of them), so that a noisy machine slows every setting
+alike. Prints ms per solve, outer GMRES iterations, fine and coarse FFT round
+trips, contacts, and the velocity's distance to the default setting's (every
+setting solves the same system to gmres_tol: the distance is the tolerance,
+not an error). Writes results/farfield_settings.{json,md}.
+
+States: --states "N,phi,strain" triples; constant mu 0.5, Gamma 1, from a
+random packing sheared that strain with the far field (the default: a
+contact-free N = 200, phi 0.4 state and a contact-rich N = 300, phi 0.5 one).
+
+Usage: python benchmarks/farfield_settings.py [--rounds 10] [--states 200,0.4,0.004 300,0.5,0.1]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from _common import write  # noqa: E402
+from jaxsusp import farfield, packing, simulate  # noqa: E402
+from jaxsusp.neighbours import advance_until  # noqa: E402
+from jaxsusp.scene import Scene  # noqa: E402
+
+SETTINGS = {
+    "default": {},
+    "coarse_iterations 6": dict(coarse_iterations=6),
+    "coarse_iterations 8": dict(coarse_iterations=8),
+    "coarse_iterations 12": dict(coarse_iterations=12),
+    "coarse grid 18 per side": dict(coarse_grid=18),
+    "coarse_window_tol 0.05": dict(coarse_window_tol=0.05),
+    "precondition_tol 0.3": dict(precondition_tol=0.3),
+    "precondition_tol 0.8": dict(precondition_tol=0.8),
+    "precondition_maxiter 1": dict(precondition_maxiter=1),
+    "precondition_maxiter 0 (block Jacobi)": dict(precondition_maxiter=0),
+    "one level": dict(coarse_grid=None),
+}
+
+
+def build(scene, options, state=None, positions=None, strain=0.0):
+    """Jitted evaluate of the far-field model built with ``options`` and its first
+    solve at ``state`` (None: the state after ``strain`` from ``positions``)."""
+    original = farfield.far_field_model
+    farfield.far_field_model = lambda *a, **k: original(*a, **{**k, **options})
+    try:
+        simulate._compiled.cache_clear()  # one program per setting
+        sim = simulate.make_simulation(scene)
+        st = state
+        if st is None:
+            st0 = sim.init(positions / scene.box_length)
+            _, st, _ = advance_until(sim, st0, sim.params, strain)
+        ev = jax.jit(sim.evaluate)
+        first = ev(st, sim.params)
+        jax.block_until_ready(first.v)
+    finally:
+        farfield.far_field_model = original
+    return ev, st, sim, first
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--states", nargs="+", default=["200,0.4,0.004", "300,0.5,0.1"])
+    args = ap.parse_args()
+    rows, table = [], []
+    for spec in args.states:
+        n, phi, strain = int(spec.split(",")[0]), float(spec.split(",")[1]), float(spec.split(",")[2])
+        scene = Scene(phi, n_particles=n, far_field=True, mu=("constant", 0.5), reduced_shear_rate=1.0, seed=3)
+        positions, _ = packing.random_packing(scene)
+        # The default setting's run reaches the state; every setting and the near field solve at it.
+        runs = {"default": build(scene, {}, positions=positions, strain=strain)}
+        state = runs["default"][1]
+        runs.update({name: build(scene, opts, state=state) for name, opts in SETTINGS.items() if name != "default"})
+        near_scene = scene.replace(far_field=False)
+        simulate._compiled.cache_clear()
+        near_sim = simulate.make_simulation(near_scene)
+        near_ev = jax.jit(near_sim.evaluate)
+        jax.block_until_ready(near_ev(state, near_sim.params).v)
+        runs["near field only"] = (near_ev, state, near_sim, near_ev(state, near_sim.params))
+        best = dict.fromkeys(runs, np.inf)
+        for _ in range(args.rounds):
+            for name, (ev, st, sim, _) in runs.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(ev(st, sim.params).v)
+                best[name] = min(best[name], time.perf_counter() - t0)
+        ref = np.asarray(runs["default"][3].v)
+        table += [f"N = {n}, phi = {phi}, after {strain} strain (constant mu 0.5, Gamma 1), best of {args.rounds}:", "",
+                  "| setting | ms per solve | x default | GMRES it. | FFT trips | coarse trips | contacts | |dV|/|V| to default |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, (_, _, _, e) in runs.items():
+            i = e.info
+            row = dict(N=n, phi=phi, strain=strain, setting=name, ms=1e3 * best[name],
+                       iterations=int(i["iterations"]), fft_round_trips=int(i.get("fft_round_trips", 0)),
+                       coarse_round_trips=int(i.get("coarse_round_trips", 0)), contacts=int(i["n_contacts"]),
+                       distance=float(np.linalg.norm(np.asarray(e.v) - ref) / np.linalg.norm(ref)))
+            rows.append(row)
+            table.append(f"| {name} | {row['ms']:.1f} | {best[name] / best['default']:.2f} | {row['iterations']} | "
+                         f"{row['fft_round_trips']} | {row['coarse_round_trips']} | {row['contacts']} | "
+                         f"{row['distance']:.1e} |")
+            print(row, flush=True)
+        table.append("")
+    table.append("The near-field row solves the near-field model at the same state (its |dV| is the far field's "
+                 "share of the velocities, not an error).")
+    write("farfield_settings", {"rows": rows}, "\n".join(table))
+
+
+if __name__ == "__main__":
+    main()
