@@ -1,0 +1,110 @@
+"""Do the velocities of successive implicit steps alternate? Warm starts against the step size.
+
+The LF-DEM scene (N = 200, phi 0.45, mu 1, Gamma 1) sheared --strain, then
+--steps implicit steps at the automatic step times a factor (--factors; 1 is
+the rules' step). At each step k >= 2 the same solve is started cold, from the
+previous step's velocities (the default warm start) and from their linear
+extrapolation; printed: the CG iterations of each, how far each guess is from
+the solution, the cosine between successive velocity changes (near -1: a
+period-2 oscillation, the velocities alternate from step to step), the
+rotational share of the change, and whether contacts flip between sticking
+and sliding or reverse their friction force. Writes
+results/step_chatter.{json,md}.
+
+Usage: python benchmarks/step_chatter.py [--strain 1] [--steps 25] [--factors 1 0.5 0.25]
+"""
+import argparse
+import dataclasses
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from _common import implicit_step_parts, write  # noqa: E402
+from near_field_preconditioner import lfdem_state  # noqa: E402
+from jaxsusp import neighbours as _nb  # noqa: E402
+from jaxsusp import velocity as _vel  # noqa: E402
+
+
+def per_slot(ev, values, p_cap, fill):
+    """Packed per-pair values onto the neighbour list's slots (pairs keep their slot between steps)."""
+    out = np.full((p_cap + 1,) + np.shape(values)[1:], fill, dtype=float)
+    slots = np.asarray(ev.slots)
+    ok = slots < p_cap
+    out[slots[ok]] = np.asarray(values)[ok]
+    return out[:p_cap]
+
+
+def study(scene, sim, st0, factor, steps):
+    _, evaluate, geometry, control = implicit_step_parts(scene, sim, _vel.SolveSettings(cg_tol=1e-6))
+
+    @jax.jit
+    def step_eval(state, p):
+        geom = geometry(state)
+        dt = control.implicit_step(state, p, geom) * factor
+        return evaluate(state, p, dt, geom), dt
+
+    p, st = sim.params, st0
+    states, evs, dts = [], [], []
+    for _ in range(steps):
+        ev, dt = step_eval(st, p)
+        states.append(st), evs.append(ev), dts.append(float(dt))
+        _, st, _ = _nb.advance_until(sim, st, p, float(st.strain) + float(dt) * float(ev.gammadot))
+    p_cap = states[0].y.shape[0]
+    closed = [per_slot(e, e.contacts.closed, p_cap, 0) > 0 for e in evs]
+    sliding = [per_slot(e, e.contacts.sliding & e.contacts.closed, p_cap, 0) > 0 for e in evs]
+    ft = [per_slot(e, e.contacts.ft, p_cap, 0.0) for e in evs]
+    rows = []
+    for k in range(2, steps):
+        v, v1, v2 = evs[k].v, evs[k - 1].v, evs[k - 2].v
+        extrapolated = v1 + (dts[k - 1] / dts[k - 2]) * (v1 - v2)
+        its = {name: int(step_eval(dataclasses.replace(states[k], v_guess=guess), p)[0].info["iterations"])
+               for name, guess in (("cold", jnp.zeros_like(v)), ("previous", v1), ("extrapolated", extrapolated))}
+        err = lambda g: float(jnp.linalg.norm(g - v) / jnp.linalg.norm(v))  # noqa: E731
+        d1, d0 = (v - v1).ravel(), (v1 - v2).ravel()
+        change = np.asarray(v - v1)
+        both = closed[k] & closed[k - 1]
+        n1, n0 = np.linalg.norm(ft[k], axis=1), np.linalg.norm(ft[k - 1], axis=1)
+        loaded = both & (n1 > 0) & (n0 > 0)
+        cos_ft = np.sum(ft[k] * ft[k - 1], axis=1)[loaded] / (n1 * n0)[loaded]
+        rows.append(dict(
+            step=k, dt=dts[k], iterations=its, guess_error_previous=err(v1), guess_error_extrapolated=err(extrapolated),
+            cos_successive_changes=float(jnp.dot(d1, d0) / (jnp.linalg.norm(d1) * jnp.linalg.norm(d0))),
+            rotational_share=float(np.sum(change[:, 3:] ** 2) / np.sum(change**2)),
+            contacts=int(both.sum()), stick_slip_flips=int((both & (sliding[k] != sliding[k - 1])).sum()),
+            reversed_friction=int(np.sum(cos_ft < 0))))
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--strain", type=float, default=1.0)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 0.5, 0.25])
+    args = ap.parse_args()
+    scene, sim, st = lfdem_state(args.strain)
+    out, table = {}, ["| step / rules' step | dt (strain) | CG it. cold / previous V / extrapolated | "
+                      "guess error previous / extrapolated | cos of successive changes | rotational share | "
+                      "contacts | stick-slip flips per step | friction reversals per step |",
+                      "|---|---|---|---|---|---|---|---|---|"]
+    for f in args.factors:
+        rows = study(scene, sim, st, f, args.steps)
+        out[str(f)] = rows
+        med = lambda key: float(np.median([r[key] for r in rows]))  # noqa: E731
+        mean = lambda key: float(np.mean([r[key] for r in rows]))  # noqa: E731
+        its = {k: np.mean([r["iterations"][k] for r in rows]) for k in ("cold", "previous", "extrapolated")}
+        table.append(f"| {f:g} | {med('dt'):.2e} | {its['cold']:.1f} / {its['previous']:.1f} / {its['extrapolated']:.1f} | "
+                     f"{med('guess_error_previous'):.1e} / {med('guess_error_extrapolated'):.1e} | "
+                     f"{med('cos_successive_changes'):.2f} | {med('rotational_share'):.2f} | {mean('contacts'):.0f} | "
+                     f"{mean('stick_slip_flips'):.1f} | {mean('reversed_friction'):.1f} |")
+        print(table[-1], flush=True)
+    table += ["", f"LF-DEM scene after {args.strain} strain, {args.steps} steps per row (statistics over steps 2.."
+              f"{args.steps - 1}: iterations are means, the rest medians or means per step), cg_tol 1e-6."]
+    write("step_chatter", {"rows": out, "strain": args.strain}, "\n".join(table))
+
+
+if __name__ == "__main__":
+    main()
