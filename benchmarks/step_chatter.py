@@ -8,10 +8,12 @@ extrapolation; printed: the CG iterations of each, how far each guess is from
 the solution, the cosine between successive velocity changes (near -1: a
 period-2 oscillation, the velocities alternate from step to step), the
 rotational share of the change, and whether contacts flip between sticking
-and sliding or reverse their friction force. Writes
+and sliding or reverse their friction force. A second table repeats the
+rules' step for other constant friction coefficients (--mus; the same scene
+otherwise, each sheared --strain from its packing). Writes
 results/step_chatter.{json,md}.
 
-Usage: python benchmarks/step_chatter.py [--strain 1] [--steps 25] [--factors 1 0.5 0.25]
+Usage: python benchmarks/step_chatter.py [--strain 1] [--steps 25] [--factors 1 0.5 0.25] [--mus 0 0.27 10]
 """
 import argparse
 import dataclasses
@@ -27,6 +29,9 @@ from _common import implicit_step_parts, write  # noqa: E402
 from near_field_preconditioner import lfdem_state  # noqa: E402
 from jaxsusp import neighbours as _nb  # noqa: E402
 from jaxsusp import velocity as _vel  # noqa: E402
+from jaxsusp.packing import random_packing  # noqa: E402
+from jaxsusp.scene import Scene  # noqa: E402
+from jaxsusp.simulate import make_simulation  # noqa: E402
 
 
 def per_slot(ev, values, p_cap, fill):
@@ -74,7 +79,7 @@ def study(scene, sim, st0, factor, steps):
             step=k, dt=dts[k], iterations=its, guess_error_previous=err(v1), guess_error_extrapolated=err(extrapolated),
             cos_successive_changes=float(jnp.dot(d1, d0) / (jnp.linalg.norm(d1) * jnp.linalg.norm(d0))),
             rotational_share=float(np.sum(change[:, 3:] ** 2) / np.sum(change**2)),
-            contacts=int(both.sum()), stick_slip_flips=int((both & (sliding[k] != sliding[k - 1])).sum()),
+            contacts=int(both.sum()), sliding=int((both & sliding[k]).sum()), stick_slip_flips=int((both & (sliding[k] != sliding[k - 1])).sum()),
             reversed_friction=int(np.sum(cos_ft < 0))))
     return rows
 
@@ -84,25 +89,41 @@ def main():
     ap.add_argument("--strain", type=float, default=1.0)
     ap.add_argument("--steps", type=int, default=25)
     ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 0.5, 0.25])
+    ap.add_argument("--mus", type=float, nargs="*", default=[0.0, 0.27, 10.0])
     args = ap.parse_args()
-    scene, sim, st = lfdem_state(args.strain)
-    out, table = {}, ["| step / rules' step | dt (strain) | CG it. cold / previous V / extrapolated | "
-                      "guess error previous / extrapolated | cos of successive changes | rotational share | "
-                      "contacts | stick-slip flips per step | friction reversals per step |",
-                      "|---|---|---|---|---|---|---|---|---|"]
-    for f in args.factors:
-        rows = study(scene, sim, st, f, args.steps)
-        out[str(f)] = rows
+    header = ("| {} | dt (strain) | CG it. cold / previous V / extrapolated | "
+              "guess error previous / extrapolated | cos of successive changes | rotational share | "
+              "contacts | sliding | stick-slip flips per step | friction reversals per step |")
+    rule = "|---|---|---|---|---|---|---|---|---|---|"
+
+    def line(label, rows):
         med = lambda key: float(np.median([r[key] for r in rows]))  # noqa: E731
         mean = lambda key: float(np.mean([r[key] for r in rows]))  # noqa: E731
         its = {k: np.mean([r["iterations"][k] for r in rows]) for k in ("cold", "previous", "extrapolated")}
-        table.append(f"| {f:g} | {med('dt'):.2e} | {its['cold']:.1f} / {its['previous']:.1f} / {its['extrapolated']:.1f} | "
-                     f"{med('guess_error_previous'):.1e} / {med('guess_error_extrapolated'):.1e} | "
-                     f"{med('cos_successive_changes'):.2f} | {med('rotational_share'):.2f} | {mean('contacts'):.0f} | "
-                     f"{mean('stick_slip_flips'):.1f} | {mean('reversed_friction'):.1f} |")
+        return (f"| {label} | {med('dt'):.2e} | {its['cold']:.1f} / {its['previous']:.1f} / {its['extrapolated']:.1f} | "
+                f"{med('guess_error_previous'):.1e} / {med('guess_error_extrapolated'):.1e} | "
+                f"{med('cos_successive_changes'):.2f} | {med('rotational_share'):.2f} | {mean('contacts'):.0f} | "
+                f"{mean('sliding'):.0f} | {mean('stick_slip_flips'):.1f} | {mean('reversed_friction'):.1f} |")
+
+    scene, sim, st = lfdem_state(args.strain)
+    out, table = {"factors": {}, "mu": {}}, [header.format("step / rules' step (mu = 1)"), rule]
+    for f in args.factors:
+        out["factors"][str(f)] = rows = study(scene, sim, st, f, args.steps)
+        table.append(line(f"{f:g}", rows))
         print(table[-1], flush=True)
-    table += ["", f"LF-DEM scene after {args.strain} strain, {args.steps} steps per row (statistics over steps 2.."
-              f"{args.steps - 1}: iterations are means, the rest medians or means per step), cg_tol 1e-6."]
+    if args.mus:
+        table += ["", header.format("mu (rules' step)"), rule]
+        for mu in args.mus:
+            scene_mu = Scene(phi=0.45, n_particles=200, mu=("constant", mu), reduced_shear_rate=1.0)
+            x, _ = random_packing(scene_mu)
+            sim_mu = make_simulation(scene_mu, cg_tol=1e-6)
+            _, st_mu, _ = _nb.advance_until(sim_mu, sim_mu.init(x / scene_mu.box_length), sim_mu.params, args.strain)
+            out["mu"][str(mu)] = rows = study(scene_mu, sim_mu, st_mu, 1.0, args.steps)
+            table.append(line(f"{mu:g}", rows))
+            print(table[-1], flush=True)
+    table += ["", f"LF-DEM scene (N = 200, phi 0.45, Gamma 1) after {args.strain} strain, {args.steps} steps per row "
+              f"(statistics over steps 2..{args.steps - 1}: iterations are means, the rest medians or means per step), "
+              "cg_tol 1e-6; sliding: contacts at the Coulomb limit."]
     write("step_chatter", {"rows": out, "strain": args.strain}, "\n".join(table))
 
 
