@@ -13,7 +13,14 @@ rules' step for other constant friction coefficients (--mus; the same scene
 otherwise, each sheared --strain from its packing). Writes
 results/step_chatter.{json,md}.
 
+--sliding-stiffness (a diagnostic, not physics): sliding contacts get the
+sticking contacts' tangential stiffness in the implicit step's operator,
+isotropic (so it also resists slip along the force, which the law does not),
+instead of none; the rules' step of the mu = 1 scene only, written to
+results/step_chatter_sliding_stiffness.{json,md}.
+
 Usage: python benchmarks/step_chatter.py [--strain 1] [--steps 25] [--factors 1 0.5 0.25] [--mus 0 0.27 10]
+       python benchmarks/step_chatter.py --sliding-stiffness
 """
 import argparse
 import dataclasses
@@ -27,6 +34,8 @@ import numpy as np  # noqa: E402
 
 from _common import implicit_step_parts, write  # noqa: E402
 from near_field_preconditioner import lfdem_state  # noqa: E402
+from jaxsusp import contact as _law  # noqa: E402
+from jaxsusp import contact_forces as _cf  # noqa: E402
 from jaxsusp import neighbours as _nb  # noqa: E402
 from jaxsusp import velocity as _vel  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
@@ -90,7 +99,19 @@ def main():
     ap.add_argument("--steps", type=int, default=25)
     ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 0.5, 0.25])
     ap.add_argument("--mus", type=float, nargs="*", default=[0.0, 0.27, 10.0])
+    ap.add_argument("--sliding-stiffness", action="store_true")
     args = ap.parse_args()
+    name = "step_chatter"
+    if args.sliding_stiffness:
+        original = _cf.contact_stiffness
+
+        def with_sliding(geom, cf, params, friction=True):
+            k = original(geom, cf, params, friction)
+            d = jnp.where(cf.closed, cf.delta, 0.0)
+            return k._replace(kt=jnp.where(cf.closed, _law.tangential_stiffness(cf.fn, d), 0.0))
+
+        _cf.contact_stiffness = with_sliding
+        args.factors, args.mus, name = [1.0], [], "step_chatter_sliding_stiffness"
     header = ("| {} | dt (strain) | CG it. cold / previous V / extrapolated | "
               "guess error previous / extrapolated | cos of successive changes | rotational share | "
               "contacts | sliding | stick-slip flips per step | friction reversals per step |")
@@ -124,7 +145,10 @@ def main():
     table += ["", f"LF-DEM scene (N = 200, phi 0.45, Gamma 1) after {args.strain} strain, {args.steps} steps per row "
               f"(statistics over steps 2..{args.steps - 1}: iterations are means, the rest medians or means per step), "
               "cg_tol 1e-6; sliding: contacts at the Coulomb limit."]
-    write("step_chatter", {"rows": out, "strain": args.strain}, "\n".join(table))
+    if args.sliding_stiffness:
+        table.append("Diagnostic: sliding contacts carry the sticking contacts' tangential stiffness in the "
+                     "implicit step (pre-shear included).")
+    write(name, {"rows": out, "strain": args.strain, "sliding_stiffness": args.sliding_stiffness}, "\n".join(table))
 
 
 if __name__ == "__main__":
