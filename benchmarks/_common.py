@@ -112,3 +112,36 @@ def implicit_step_evaluation(scene, sim, settings):
         return evaluate(state, p, control.implicit_step(state, p, geom), geom)
 
     return jax.jit(ev)
+
+
+def compiled_evaluate(scene, state=None, positions=None, strain=0.0):
+    """(jitted evaluate, state, sim, first Evaluation) of a program of its own for ``scene``
+    (the compilation cache is cleared first, so module patches made by the caller take
+    effect); the state: ``state``, or ``positions`` sheared ``strain``."""
+    import jax
+
+    from jaxsusp import simulate
+    from jaxsusp.neighbours import advance_until
+
+    simulate._compiled.cache_clear()
+    sim = simulate.make_simulation(scene)
+    if state is None:
+        _, state, _ = advance_until(sim, sim.init(positions / scene.box_length), sim.params, strain)
+    ev = jax.jit(sim.evaluate)
+    first = ev(state, sim.params)
+    jax.block_until_ready(first.v)
+    return ev, state, sim, first
+
+
+def best_in_turns(runs: dict, rounds: int) -> dict:
+    """Best wall time (s) of each ``runs[name] = (evaluate, state, sim, ...)``, all timed in
+    turns for ``rounds`` rounds, so that a noisy machine slows each alike."""
+    import jax
+
+    best = dict.fromkeys(runs, float("inf"))
+    for _ in range(rounds):
+        for name, (ev, st, sim, *_) in runs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(ev(st, sim.params).v)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best

@@ -19,16 +19,14 @@ Usage: python benchmarks/farfield_settings.py [--rounds 10] [--states 200,0.4,0.
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from _common import write  # noqa: E402
-from jaxsusp import farfield, packing, simulate  # noqa: E402
-from jaxsusp.neighbours import advance_until  # noqa: E402
+from _common import best_in_turns, compiled_evaluate, write  # noqa: E402
+from jaxsusp import farfield, packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 
 SETTINGS = {
@@ -47,23 +45,13 @@ SETTINGS = {
 
 
 def build(scene, options, state=None, positions=None, strain=0.0):
-    """Jitted evaluate of the far-field model built with ``options`` and its first
-    solve at ``state`` (None: the state after ``strain`` from ``positions``)."""
+    """_common.compiled_evaluate with the far-field model built with ``options``."""
     original = farfield.far_field_model
     farfield.far_field_model = lambda *a, **k: original(*a, **{**k, **options})
     try:
-        simulate._compiled.cache_clear()  # one program per setting
-        sim = simulate.make_simulation(scene)
-        st = state
-        if st is None:
-            st0 = sim.init(positions / scene.box_length)
-            _, st, _ = advance_until(sim, st0, sim.params, strain)
-        ev = jax.jit(sim.evaluate)
-        first = ev(st, sim.params)
-        jax.block_until_ready(first.v)
+        return compiled_evaluate(scene, state, positions, strain)
     finally:
         farfield.far_field_model = original
-    return ev, st, sim, first
 
 
 def main():
@@ -80,18 +68,8 @@ def main():
         runs = {"default": build(scene, {}, positions=positions, strain=strain)}
         state = runs["default"][1]
         runs.update({name: build(scene, opts, state=state) for name, opts in SETTINGS.items() if name != "default"})
-        near_scene = scene.replace(far_field=False)
-        simulate._compiled.cache_clear()
-        near_sim = simulate.make_simulation(near_scene)
-        near_ev = jax.jit(near_sim.evaluate)
-        jax.block_until_ready(near_ev(state, near_sim.params).v)
-        runs["near field only"] = (near_ev, state, near_sim, near_ev(state, near_sim.params))
-        best = dict.fromkeys(runs, np.inf)
-        for _ in range(args.rounds):
-            for name, (ev, st, sim, _) in runs.items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(ev(st, sim.params).v)
-                best[name] = min(best[name], time.perf_counter() - t0)
+        runs["near field only"] = compiled_evaluate(scene.replace(far_field=False), state)
+        best = best_in_turns(runs, args.rounds)
         ref = np.asarray(runs["default"][3].v)
         table += [f"N = {n}, phi = {phi}, after {strain} strain (constant mu 0.5, Gamma 1), best of {args.rounds}:", "",
                   "| setting | ms per solve | x default | GMRES it. | FFT trips | coarse trips | contacts | |dV|/|V| to default |",

@@ -58,9 +58,9 @@ class SplitOperator(NamedTuple):
       blocks, the block-Jacobi blocks); i, j: (P,) pair particle indices (None
       without pairs); upper: (P, 6, 6) the (i, j) block; lower: (P, 6, 6) the
       (j, i) block. A product is then one (N, 6, 6) and two (P, 6, 6) batched
-      products: half the work of the pairs' (P, 12, 12) blocks, whose self
-      blocks are summed into ``diag`` once per solve (measured: ~0.8x the time
-      of the pair form per product, benchmarks/farfield_cost.py).
+      products: half the arithmetic of the pairs' (P, 12, 12) blocks, whose
+      self blocks are summed into ``diag`` once per solve (measured: 0.86-0.97x
+      the pair form's solve time, benchmarks/split_operator.py).
     """
 
     diag: jax.Array
