@@ -108,7 +108,8 @@ def main():
         def with_sliding(geom, cf, params, friction=True):
             k = original(geom, cf, params, friction)
             d = jnp.where(cf.closed, cf.delta, 0.0)
-            return k._replace(kt=jnp.where(cf.closed, _law.tangential_stiffness(cf.fn, d), 0.0))
+            return k._replace(kt=jnp.where(cf.closed, _law.tangential_stiffness(cf.fn, d), 0.0),
+                             ks=jnp.zeros_like(k.ks))
 
         _cf.contact_stiffness = with_sliding
         args.factors, args.mus, name = [1.0], [], "step_chatter_sliding_stiffness"

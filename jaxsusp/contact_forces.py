@@ -171,23 +171,44 @@ class ContactStiffness(NamedTuple):
     """Stiffness of each pair's springs for the linearised implicit step.
 
     kn: (P,) dFn/ddelta of closed contacts (0 otherwise).
-    kt: (P,) tangential stiffness of sticking contacts (0 for sliding or open
-      ones: their force is pinned at the Coulomb limit).
+    kt: (P,) tangential stiffness of sticking contacts (0 for sliding or open ones).
+    ks: (P,) tangential stiffness of sliding contacts (0 otherwise): on the
+      Coulomb circle Ft = -mu Fn yhat changes with the spring y only through
+      its direction, dFt/dy = -(mu Fn / |y|) (I - yhat yhat) = -ks (I - s s),
+      with ks = mu Fn / |y| (= kt of eq 2.10, the spring being cut back to
+      |y| = mu Fn / kt).
+    s: (P, 3) unit direction of a sliding contact's spring (0 otherwise): the
+      direction along which slip carries no extra force.
     """
 
     kn: jax.Array
     kt: jax.Array
+    ks: jax.Array
+    s: jax.Array
 
 
 def contact_stiffness(geom, cf: ContactForces, params, friction: bool = True) -> ContactStiffness:
-    """Spring constants of eqs 2.3/2.8 (derivative) and 2.10 for the implicit step."""
+    """Spring constants of eqs 2.3/2.8 (derivative) and 2.9/2.10 for the implicit step.
+
+    Sticking contacts get the isotropic tangential stiffness kt; sliding ones
+    the consistent linearisation of the Coulomb force, kt restricted to the
+    directions normal to their spring (ContactStiffness.ks, .s). Its magnitude
+    also follows Fn (d(mu Fn)/dFn kn d(delta)/dt along -s), a normal-tangential
+    coupling that would make the operator non-symmetric; it is left out (the
+    magnitude is the start-of-step limit).
+    """
     d = jnp.where(cf.closed, cf.delta, 0.0)
     kn = jnp.where(cf.closed, _law.normal_stiffness(d, params.lc, params.delta_c, params.hr, params.nu), 0.0)
-    if friction:
-        kt = jnp.where(cf.closed & ~cf.sliding, _law.tangential_stiffness(cf.fn, d), 0.0)
-    else:
-        kt = jnp.zeros_like(kn)
-    return ContactStiffness(kn, kt)
+    if not friction:
+        z = jnp.zeros_like(kn)
+        return ContactStiffness(kn, z, z, jnp.zeros_like(geom.n))
+    k_spring = _law.tangential_stiffness(cf.fn, d)
+    kt = jnp.where(cf.closed & ~cf.sliding, k_spring, 0.0)
+    size = _safe_norm(cf.y)
+    on_circle = cf.closed & cf.sliding & (size > 0)
+    ks = jnp.where(on_circle, k_spring, 0.0)
+    s = jnp.where(on_circle[:, None], cf.y / jnp.where(on_circle, size, 1.0)[:, None], 0.0)
+    return ContactStiffness(kn, kt, ks, s)
 
 
 def normal_velocity(geom, V, gammadot):
@@ -197,14 +218,21 @@ def normal_velocity(geom, V, gammadot):
     return jnp.sum(du * geom.n, -1)
 
 
+def tangential_force_rate(k: ContactStiffness, u_t):
+    """dFt/dt of every pair at tangential contact velocities u_t (P, 3), (P, 3):
+    -kt u_t (sticking), -ks (u_t - s (s . u_t)) (sliding)."""
+    along = jnp.sum(k.s * u_t, -1, keepdims=True) * k.s
+    return -k.kt[:, None] * u_t - k.ks[:, None] * (u_t - along)
+
+
 def spring_force_rate(geom, k: ContactStiffness, V, gammadot):
     """d(F_i)/dt of every pair's springs at velocities V, (P, 3).
 
-    dFn/dt = kn d(delta)/dt along -n; dFt/dt = -kt u_t (sticking contacts).
+    dFn/dt = kn d(delta)/dt along -n; dFt/dt of tangential_force_rate.
     Linear in (V, gammadot): the implicit step adds dt times this to the forces.
     """
     rate = -(k.kn * normal_velocity(geom, V, gammadot))[:, None] * geom.n
-    return rate - k.kt[:, None] * contact_velocity(geom, V, gammadot)
+    return rate + tangential_force_rate(k, contact_velocity(geom, V, gammadot))
 
 
 def pair_to_particles(geom, f_i, n_particles: int):
@@ -223,7 +251,9 @@ def stiffness_pair_blocks(geom, k: ContactStiffness):
     lubrication blocks in one matrix-vector product.
 
     J_n = [n, 0, -n, 0] (d delta/dt); J_t = P_t [I, -a_i [n]x, -I, -a_j [n]x]
-    (tangential velocity of the contact points, contact_velocity).
+    (tangential velocity of the contact points, contact_velocity); the
+    tangential stiffness is kt I for sticking and ks (I - s s) for sliding
+    contacts (contact_stiffness).
     """
     n = geom.n
     eye = jnp.eye(3)
@@ -235,4 +265,7 @@ def stiffness_pair_blocks(geom, k: ContactStiffness):
     jt = jnp.concatenate([p_t, rot_i, -p_t, rot_j], axis=2)  # (P, 3, 12)
     z = jnp.zeros_like(n)
     jn = jnp.concatenate([n, z, -n, z], axis=1)  # (P, 12)
-    return k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :] + k.kt[:, None, None] * jnp.einsum("pka,pkb->pab", jt, jt)
+    tt = jnp.einsum("pka,pkb->pab", jt, jt)
+    sj = jnp.einsum("pk,pka->pa", k.s, jt)  # s . J_t: slip along the spring
+    tangential = (k.kt + k.ks)[:, None, None] * tt - k.ks[:, None, None] * sj[:, :, None] * sj[:, None, :]
+    return k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :] + tangential

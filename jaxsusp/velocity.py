@@ -285,7 +285,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             fn = cf_.fn + dt * k.kn * _cf.normal_velocity(geom, v, g)
             ft = cf_.ft
             if has_friction:
-                ft = ft - dt * k.kt[:, None] * _cf.contact_velocity(geom, v, g)
+                ft = ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(geom, v, g))
             return cf_._replace(fn=fn, ft=ft)
 
         def step_error(v, g, eta, cf_lin):
@@ -294,8 +294,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
 
             The step is one Newton iteration of backward Euler: the balance holds for
             the contact forces linearised over the step (Fn + dt kn d(delta)/dt,
-            Ft - dt kt u_t) and for lubrication at the start geometry. The defect is
-            what backward Euler's own equations leave over at the end of the step,
+            Ft + dt dFt/dt of contact_forces.tangential_force_rate) and for
+            lubrication at the start geometry. The defect is what backward Euler's own equations leave over at the end of the step,
             per listed pair: the law's force at the end configuration (delta + dt
             d(delta)/dt, spring y + dt u_t, stick or slip decided there, contacts that
             open or close within the step included) minus the linearised force, and
@@ -306,10 +306,11 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
 
             Returns (error, parts): error = normal + tangential + squeeze, the
             relative stress error the step's velocities answer to; parts also holds
-            "sliding", the defect of contacts sliding at the start of the step (their
-            re-stick or turn within the step), which is left out of the error: their
-            force is pinned at the Coulomb limit for the step and the next step
-            corrects it from the spring it was given. Measured
+            "sliding", the defect of contacts sliding at the start of the step that
+            re-stick within the step, which is left out of the error: their force is
+            linearised on the Coulomb circle for the step and the next step corrects
+            it from the spring it was given. Measured before the sliding contacts'
+            consistent linearisation (with their force pinned for the step)
             (benchmarks/step_defect.py), that part is flat in dt (0.13-0.18 of the
             stress from 6e-5 to 2e-3 strain per step at mu = 1, Gamma = 0.01, where
             6e-5 is converged to 0.15 %) and tells nothing of the bias.
@@ -331,12 +332,14 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
                 limit_end = p.friction_law.threshold(fn_law, p.lc)
                 ft_law, _, _ = _law.spring_slider(y_end, _law.tangential_stiffness(fn_law, d_end), limit_end)
                 ft_law = jnp.where(closed_end[:, None], ft_law, 0.0)
-                # Sliding at the start: only the change of the Coulomb limit counts.
-                size_t = norm(cf.ft)
-                pinned = cf.ft * (limit_end / jnp.where(size_t > 0, size_t, 1.0))[:, None]
-                d_t = norm(jnp.where(cf.sliding[:, None] & closed_end[:, None], pinned, ft_law) - cf_lin.ft)
+                # Sliding at the start: against the law's force if it slides on, at
+                # the end-of-step limit along the end-of-step spring (its re-stick
+                # is the "sliding" part below).
+                size_y = norm(y_end)
+                on_circle = -y_end * (limit_end / jnp.where(size_y > 0, size_y, 1.0))[:, None]
+                d_t = norm(jnp.where(cf.sliding[:, None] & closed_end[:, None], on_circle, ft_law) - cf_lin.ft)
                 parts["tangential"] = rel(d_t)
-                parts["sliding"] = rel(jnp.where(cf.sliding, norm(ft_law - cf_lin.ft), 0.0))
+                parts["sliding"] = rel(jnp.where(cf.sliding & closed_end, norm(ft_law - on_circle), 0.0))
             if lub:
                 change = (_cf.squeeze_resistance(geom, geom.gap - dt * w, p.hr)
                           - _cf.squeeze_resistance(geom, geom.gap, p.hr))

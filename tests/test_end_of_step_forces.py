@@ -93,7 +93,76 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
     cf0 = _cf.contact_forces(ev.geom, st.y[jnp.minimum(ev.slots, st.y.shape[0] - 1)], p)
     k = _cf.contact_stiffness(ev.geom, cf0, p)
     fn_lin = cf0.fn + dt * k.kn * _cf.normal_velocity(ev.geom, ev.v, ev.gammadot)
-    ft_lin = cf0.ft - dt * k.kt[:, None] * _cf.contact_velocity(ev.geom, ev.v, ev.gammadot)
+    ft_lin = cf0.ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(ev.geom, ev.v, ev.gammadot))
     lim_lin = p.friction_law.threshold(jnp.maximum(fn_lin, 0.0), p.lc)
     broken = np.asarray(cf0.closed & ((fn_lin < 0) | (jnp.linalg.norm(ft_lin, axis=1) > lim_lin * (1 + 1e-9))))
     assert broken.sum() > 0
+
+
+def _sliding_pairs(p, n_pairs=6, seed=0):
+    """Closed pairs (a_i = a_j = 1, random n, delta = hr/2) whose springs sit past
+    the Coulomb limit: contact_forces cuts them onto the circle (sliding)."""
+    from jaxsusp.neighbours import PairGeometry
+
+    key_n, key_y = jax.random.split(jax.random.PRNGKey(seed))
+    n = jax.random.normal(key_n, (n_pairs, 3))
+    n = n / jnp.linalg.norm(n, axis=1, keepdims=True)
+    gap = jnp.full(n_pairs, 0.5 * p.hr)
+    dist = 2.0 + gap
+    one = jnp.ones(n_pairs)
+    geom = PairGeometry(i=jnp.zeros(n_pairs, int), j=jnp.ones(n_pairs, int), r=n * dist[:, None], dist=dist, n=n,
+                        gap=gap, a_i=one, a_j=one, mask=jnp.ones(n_pairs, bool))
+    y = 10.0 * jax.random.normal(key_y, (n_pairs, 3))
+    y = y - jnp.sum(y * n, 1, keepdims=True) * n
+    return geom, y
+
+
+def test_sliding_contacts_are_linearised_on_the_coulomb_circle():
+    """A sliding contact's force -mu Fn y/|y| turns with its spring: the implicit step's
+    rate dFt/dt = -ks (I - s s) u_t (contact_stiffness) is its derivative, so the
+    linearised force at y + dt u_t is second-order accurate (log-log slope 2, where
+    the force pinned at the start of the step is first order), and slip along the
+    spring costs no force."""
+    p = _params()
+    geom, y = _sliding_pairs(p)
+    cf = _cf.contact_forces(geom, y, p)
+    assert bool(jnp.all(cf.sliding & cf.closed))
+    k = _cf.contact_stiffness(geom, cf, p)
+    assert bool(jnp.all(k.kt == 0)) and bool(jnp.all(k.ks > 0))
+    np.testing.assert_allclose(np.asarray(k.ks), np.asarray(p.friction_law.threshold(cf.fn, p.lc))
+                               / np.linalg.norm(np.asarray(cf.y), axis=1), rtol=1e-12)
+    u = jax.random.normal(jax.random.PRNGKey(5), y.shape)
+    u = u - jnp.sum(u * geom.n, 1, keepdims=True) * geom.n
+    # Only the part normal to the spring, so that every contact slides on (no re-stick).
+    u = u - jnp.sum(u * k.s, 1, keepdims=True) * k.s
+    steps = np.array([1e-2, 5e-3, 2.5e-3, 1.25e-3]) * float(jnp.max(jnp.linalg.norm(cf.y, axis=1)))
+    lin, pinned = [], []
+    for h in steps:
+        exact = _cf.contact_forces(geom, cf.y + h * u, p).ft
+        lin.append(float(jnp.max(jnp.linalg.norm(exact - (cf.ft + h * _cf.tangential_force_rate(k, u)), axis=1))))
+        pinned.append(float(jnp.max(jnp.linalg.norm(exact - cf.ft, axis=1))))
+    slope_lin = np.polyfit(np.log(steps), np.log(lin), 1)[0]
+    slope_pinned = np.polyfit(np.log(steps), np.log(pinned), 1)[0]
+    assert abs(slope_lin - 2.0) < 0.1, (slope_lin, lin)
+    assert abs(slope_pinned - 1.0) < 0.1, (slope_pinned, pinned)
+    assert lin[-1] < 0.02 * pinned[-1]
+    # Slip along the spring: no change of force, and none in the linearisation.
+    np.testing.assert_allclose(np.asarray(_cf.tangential_force_rate(k, k.s)), 0.0, atol=1e-12 * float(jnp.max(k.ks)))
+
+
+def test_sliding_stiffness_has_finite_derivatives_where_the_spring_vanishes():
+    """s = y/|y| is guarded: at y = 0 (a closed contact with mu = 0 sits at the limit)
+    the stiffness and its derivatives are finite."""
+    frictionless = Scene(phi=0.45, n_particles=40, mu=("constant", 0.0), reduced_shear_rate=1.0).params()
+    for p, s0 in ((_params(), 1.0), (frictionless, 0.0), (frictionless, 1.0)):
+        geom, y = _sliding_pairs(p, n_pairs=2)
+
+        def f(scale):
+            k = _cf.contact_stiffness(geom, _cf.contact_forces(geom, scale * y, p), p)
+            return jnp.sum(k.ks) + jnp.sum(k.s) + jnp.sum(k.kt)
+
+        assert bool(jnp.all(_cf.contact_forces(geom, s0 * y, p).sliding))
+        value, g = f(jnp.asarray(s0)), jax.jacfwd(f)(jnp.asarray(s0))
+        assert np.isfinite(float(value)) and np.isfinite(float(g))
+        check_grads(f, (jnp.asarray(s0 + 0.5),), order=1, modes=["fwd"], eps=1e-6)
+    assert float(_cf.contact_stiffness(geom, _cf.contact_forces(geom, 0.0 * y, frictionless), frictionless).ks[0]) == 0

@@ -204,7 +204,8 @@ def test_spring_pair_blocks_are_the_spring_rate(dense):
     scene, sim, st, ev = dense
     g = ev.geom
     k = cfm.contact_stiffness(g, ev.contacts, sim.params)
-    assert float(jnp.max(k.kt)) > 0 and float(jnp.max(k.kn)) > 0
+    # Sticking and sliding contacts both: the blocks hold kt I and ks (I - s s).
+    assert float(jnp.max(k.kt)) > 0 and float(jnp.max(k.kn)) > 0 and float(jnp.max(k.ks)) > 0
     v = jax.random.normal(jax.random.PRNGKey(3), (len(sim.radii), 6))
     blocks = cfm.stiffness_pair_blocks(g, k)
     pv = jnp.einsum("pkl,pl->pk", blocks, jnp.concatenate([v[g.i], v[g.j]], 1))
