@@ -8,9 +8,11 @@ results/forward_lfdem_scene.{json,md}. LF-DEM takes about 40 s for this on a
 2-core machine like ours (measured; benchmarks/README.md).
 
 --step-tol T runs the error-controlled step (make_simulation(step_tol=T)) and
-writes results/forward_lfdem_scene_step_tol_T.{json,md} instead.
+writes results/forward_lfdem_scene_step_tol_T.{json,md} instead; --tag TAG
+appends _TAG to the name (runs of other code, e.g. PYTHONPATH=<worktree of an
+older commit>, side by side).
 
-Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01]
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01] [--tag before]
 """
 import argparse
 import time
@@ -35,6 +37,7 @@ def main():
     ap.add_argument("--phi", type=float, default=0.45)
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     ap.add_argument("--step-tol", type=float, default=None)
+    ap.add_argument("--tag", default=None)
     args = ap.parse_args()
     scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
     x, _ = random_packing(scene)
@@ -48,6 +51,7 @@ def main():
     chunk = 0.05
     steps = 0
     iters = []
+    total_iterations = 0
     etas = []
     t1 = time.perf_counter()
     target = 1e-4
@@ -59,6 +63,7 @@ def main():
             width = capacity(start.nbrs)
             print(f"  neighbour buffer overflow: reallocated to {width} pair slots", flush=True)
         steps += int(cs.steps)
+        total_iterations += int(cs.total_iterations)
         print(f"  strain {target:.3f}: {int(cs.steps)} steps, max CG iterations {int(cs.max_iterations)}, "
               f"eta {float(cs.mean['eta']):.3g}, Z {float(cs.mean['contact_number']):.2f}, "
               f"{time.perf_counter() - t1:.1f} s", flush=True)
@@ -79,12 +84,14 @@ def main():
         "strain_per_s": args.strain / wall,
         "ms_per_step": 1e3 * wall / max(steps, 1),
         "cg_iterations_max": max(iters),
+        "cg_iterations_mean": total_iterations / max(steps, 1),
         "eta_mean_last_half": float(np.mean(etas[len(etas) // 2 :])),
         "peak_rss_MiB": peak_rss_mb(),
         "lfdem_reference_s": 40.0,
     }
     table = "| quantity | value |\n|---|---|\n" + "\n".join(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items())
-    write("forward_lfdem_scene" + ("" if args.step_tol is None else f"_step_tol_{args.step_tol:g}"), rows, table)
+    name = "forward_lfdem_scene" + ("" if args.step_tol is None else f"_step_tol_{args.step_tol:g}")
+    write(name + ("" if args.tag is None else f"_{args.tag}"), rows, table)
 
 
 if __name__ == "__main__":

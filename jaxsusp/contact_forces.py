@@ -192,10 +192,11 @@ def contact_stiffness(geom, cf: ContactForces, params, friction: bool = True) ->
 
     Sticking contacts get the isotropic tangential stiffness kt; sliding ones
     the consistent linearisation of the Coulomb force, kt restricted to the
-    directions normal to their spring (ContactStiffness.ks, .s). Its magnitude
-    also follows Fn (d(mu Fn)/dFn kn d(delta)/dt along -s), a normal-tangential
-    coupling that would make the operator non-symmetric; it is left out (the
-    magnitude is the start-of-step limit).
+    directions normal to their spring (ContactStiffness.ks, .s). The size of
+    a sliding force also follows Fn (d(mu Fn)/dFn kn d(delta)/dt along -s), a
+    normal-tangential coupling that would make the operator non-symmetric; it
+    is left out (the size is the start-of-step limit; docs/numerics.md
+    "Implicit contact springs" says why it is not predicted either).
     """
     d = jnp.where(cf.closed, cf.delta, 0.0)
     kn = jnp.where(cf.closed, _law.normal_stiffness(d, params.lc, params.delta_c, params.hr, params.nu), 0.0)
@@ -245,7 +246,7 @@ def pair_to_particles(geom, f_i, n_particles: int):
     return out.at[geom.j].add(jnp.concatenate([-f_i, t_j], 1))
 
 
-def stiffness_pair_blocks(geom, k: ContactStiffness):
+def stiffness_pair_blocks(geom, k: ContactStiffness, friction: bool = True):
     """Pair blocks of J^T k J on (V_i, V_j), (P, 12, 12): the implicit step's spring
     term as a resistance (symmetric positive semi-definite), so that it joins the
     lubrication blocks in one matrix-vector product.
@@ -253,9 +254,15 @@ def stiffness_pair_blocks(geom, k: ContactStiffness):
     J_n = [n, 0, -n, 0] (d delta/dt); J_t = P_t [I, -a_i [n]x, -I, -a_j [n]x]
     (tangential velocity of the contact points, contact_velocity); the
     tangential stiffness is kt I for sticking and ks (I - s s) for sliding
-    contacts (contact_stiffness).
+    contacts (contact_stiffness). ``friction`` False (trace time): the normal
+    springs only.
     """
     n = geom.n
+    z = jnp.zeros_like(n)
+    jn = jnp.concatenate([n, z, -n, z], axis=1)  # (P, 12)
+    normal = k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :]
+    if not friction:
+        return normal
     eye = jnp.eye(3)
     p_t = eye - n[:, :, None] * n[:, None, :]
     # [n]x with [n]x w = n x w.
@@ -263,9 +270,9 @@ def stiffness_pair_blocks(geom, k: ContactStiffness):
     rot_i = -geom.a_i[:, None, None] * nx
     rot_j = -geom.a_j[:, None, None] * nx
     jt = jnp.concatenate([p_t, rot_i, -p_t, rot_j], axis=2)  # (P, 3, 12)
-    z = jnp.zeros_like(n)
-    jn = jnp.concatenate([n, z, -n, z], axis=1)  # (P, 12)
     tt = jnp.einsum("pka,pkb->pab", jt, jt)
-    sj = jnp.einsum("pk,pka->pa", k.s, jt)  # s . J_t: slip along the spring
+    # s . J_t, slip along the spring: s . [n]x w = w . (s x n), and P_t s = s.
+    sxn = jnp.cross(k.s, n)
+    sj = jnp.concatenate([k.s, -geom.a_i[:, None] * sxn, -k.s, -geom.a_j[:, None] * sxn], axis=1)
     tangential = (k.kt + k.ks)[:, None, None] * tt - k.ks[:, None, None] * sj[:, :, None] * sj[:, None, :]
-    return k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :] + tangential
+    return normal + tangential

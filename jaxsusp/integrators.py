@@ -63,9 +63,13 @@ def euler_step(*, evaluate, geometry, control, commit, box_length: float, implic
         if implicit:
             g = jnp.maximum(jnp.abs(state.rate), 1e-12)
             dt = jnp.minimum(control.implicit_step(state, p, geom_all), remaining / g)
+            # Warm start: the last solution extrapolated by its trend over the last
+            # step, no further than the last step's length (docs/numerics.md,
+            # "Warm start"). Only the solve sees it; the bounds use the last solution.
+            guess = dataclasses.replace(state, v_guess=state.v_guess + jnp.minimum(dt, state.dt_last) * state.dv_dt)
             # Under stress control the rate found may differ from the estimate:
             # the last step of a chunk may then overshoot strain_end slightly.
-            ev, dt, rejected, dt_next = control.solve_implicit(evaluate, state, p, dt, geom_all)
+            ev, dt, rejected, dt_next = control.solve_implicit(evaluate, guess, p, dt, geom_all)
         else:
             ev = evaluate(state, p, listed=geom_all)
             dt_next = None

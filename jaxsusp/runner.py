@@ -91,6 +91,8 @@ def state_to_arrays(state) -> tuple[dict, dict]:
         time=np.asarray(state.time),
         y=np.asarray(state.y),
         v_guess=np.asarray(state.v_guess),
+        dv_dt=np.asarray(state.dv_dt),
+        dt_last=np.asarray(state.dt_last),
         strain_at_build=np.asarray(state.strain_at_build),
         rate=np.asarray(state.rate),
         s_guess=np.asarray(state.s_guess),
@@ -113,6 +115,9 @@ def state_from_arrays(sim, arrays, attrs):
         nbrs=_nb.from_arrays(st.nbrs, arrays, attrs),
         strain_at_build=jnp.asarray(arrays["strain_at_build"]),
         v_guess=jnp.asarray(arrays["v_guess"]),
+        # Checkpoints written before the extrapolated warm start: no trend yet.
+        dv_dt=jnp.asarray(arrays["dv_dt"]) if "dv_dt" in arrays else st.dv_dt,
+        dt_last=jnp.asarray(arrays["dt_last"]) if "dt_last" in arrays else st.dt_last,
         rate=jnp.asarray(arrays["rate"]),
         # Checkpoints written before the far-field warm start: the fresh state's.
         s_guess=jnp.asarray(arrays["s_guess"]) if "s_guess" in arrays else st.s_guess,

@@ -175,9 +175,15 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
         rebuilt = jnp.any(nbrs_new.reference_position != state.nbrs.reference_position)
         y = jax.lax.cond(rebuilt, lambda yy: _nb.remap_pair_data(_nb.pairs(state.nbrs), _nb.pairs(nbrs_new), yy, n),
                          lambda yy: yy, y)
+        # The trend of the solution, once there is a previous one (v_guess is 0 only
+        # before the first solve).
+        elapsed = time - state.time
+        trend = jnp.any(state.v_guess != 0) & (elapsed > 0)
+        dv_dt = jnp.where(trend, (v - state.v_guess) / jnp.where(trend, elapsed, 1.0), 0.0)
         return SimState(
             u=u, offset=offset, strain=strain, time=time, y=y, nbrs=nbrs_new,
-            strain_at_build=jnp.where(rebuilt, strain, state.strain_at_build), v_guess=v,
+            strain_at_build=jnp.where(rebuilt, strain, state.strain_at_build), v_guess=v, dv_dt=dv_dt,
+            dt_last=jax.lax.convert_element_type(elapsed, state.dt_last.dtype),
             # Strongly typed: a weak-typed carry would retrace the next call.
             rate=jax.lax.convert_element_type(rate, state.rate.dtype), s_guess=s_guess,
             dt_next=state.dt_next if dt_next is None else jax.lax.convert_element_type(dt_next, state.dt_next.dtype))
@@ -212,7 +218,8 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
         p_cap = _nb.pairs(nbrs).shape[1]
         return SimState(
             u=u, offset=jnp.zeros(()), strain=jnp.zeros(()), time=jnp.zeros(()), y=jnp.zeros((p_cap, 3)),
-            nbrs=nbrs, strain_at_build=jnp.zeros(()), v_guess=jnp.zeros((n, 6)), rate=jnp.asarray(rate0, float),
+            nbrs=nbrs, strain_at_build=jnp.zeros(()), v_guess=jnp.zeros((n, 6)), dv_dt=jnp.zeros((n, 6)),
+            dt_last=jnp.zeros(()), rate=jnp.asarray(rate0, float),
             # Far field: the isolated-sphere stresslets, the dilute solution.
             s_guess=rate0 * ff.einstein if ff is not None else jnp.zeros((0, 3, 3)),
             # Strongly typed (a weak-typed carry retraces advance), and not staged from a

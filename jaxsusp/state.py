@@ -59,6 +59,11 @@ class SimState:
     nbrs: jax-md NeighborList (OrderedSparse).
     strain_at_build: () strain at the last neighbour rebuild.
     v_guess: (N, 6) last velocity solution (warm start of CG).
+    dv_dt: (N, 6) change of the velocity solution per time unit over the last
+       step; the implicit step extrapolates its warm start with it (0 until
+       two solutions exist).
+    dt_last: () length of the last step (time units T; 0 before the first):
+       the extrapolation reaches no further than it.
     rate: () shear rate of the last step (the next implicit step's bound uses it).
     s_guess: (N, 3, 3) FCM stresslets of the last far-field solve (warm start
        of its GMRES); (0, 3, 3) in scenes without the far field.
@@ -74,6 +79,8 @@ class SimState:
     nbrs: object
     strain_at_build: jax.Array
     v_guess: jax.Array
+    dv_dt: jax.Array
+    dt_last: jax.Array
     rate: jax.Array
     s_guess: jax.Array
     dt_next: jax.Array
@@ -81,7 +88,8 @@ class SimState:
 
 jax.tree_util.register_dataclass(
     SimState,
-    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "rate", "s_guess",
+    data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "dv_dt", "dt_last", "rate",
+                 "s_guess",
                  "dt_next"],
     meta_fields=[],
 )

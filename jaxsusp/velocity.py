@@ -262,7 +262,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         if implicit:
             k = _cf.contact_stiffness(geom, cf, p, friction=has_friction)
             # Springs and lubrication in one set of pair blocks: one product per CG iteration.
-            springs = dt * _cf.stiffness_pair_blocks(geom, k)
+            springs = dt * _cf.stiffness_pair_blocks(geom, k, friction=has_friction)
             op = _hyd.NearField(geom.i, geom.j, springs, None, None, None) if nf is None else nf._replace(fu=nf.fu + springs)
             # The affine shear compresses and shears the springs too (per unit rate).
             affine = dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, jnp.zeros((n, 6)), 1.0), n)
@@ -295,8 +295,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             The step is one Newton iteration of backward Euler: the balance holds for
             the contact forces linearised over the step (Fn + dt kn d(delta)/dt,
             Ft + dt dFt/dt of contact_forces.tangential_force_rate) and for
-            lubrication at the start geometry. The defect is what backward Euler's own equations leave over at the end of the step,
-            per listed pair: the law's force at the end configuration (delta + dt
+            lubrication at the start geometry. The defect is what backward Euler's
+            own equations leave over at the end of the step, per listed pair: the law's force at the end configuration (delta + dt
             d(delta)/dt, spring y + dt u_t, stick or slip decided there, contacts that
             open or close within the step included) minus the linearised force, and
             the change of the squeeze resistance 6 pi a_red^2 / gap over the step

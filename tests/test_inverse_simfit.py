@@ -43,11 +43,14 @@ def test_members_share_one_simulation_and_shapes(ensembles):
         assert e.preshear_eta.shape == (2, 4) and np.all(np.isfinite(e.preshear_eta))
 
 
-def test_forward_mode_matches_central_differences_with_common_random_numbers(ensembles):
+def test_forward_mode_matches_central_differences_with_common_random_numbers():
     """d<eta>/d ln Lc, d<eta>/d ln delta_c (and <mu>) of every member: jvp vs central
     differences from the SAME start states, h = 1e-5 in ln p, fixed dt. Agreement to
-    1e-4 relative is required (measured: ~1e-6 or better)."""
-    e = ensembles[1]
+    1e-4 relative is required. The solves run at cg_tol 1e-12 here: at the package's
+    1e-9 the differences' own noise floor is about cg_tol / h = 1e-4 (measured on this
+    point 2026-12-18: 3.2e-4 in one entry, 1e-5 in the others, where 1e-12 gives
+    1.9e-5 at most and 1.6e-7 or less in six of the eight entries)."""
+    e = sf.presheared_ensemble(SCENE.replace(reduced_shear_rate=GAMMAS[1]), 2, 0.2, seed0=10, cg_tol=1e-12)
     wrt, obs = ("log_lc", "log_delta_c"), ("eta", "mu_mean")
     check = sf.finite_difference_check(e, window=WINDOW, relax=RELAX, wrt=wrt, observables=obs, h=1e-5)
     assert check.jacobian.shape == (2, 2, 2)
