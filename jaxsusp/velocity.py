@@ -309,11 +309,12 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             "sliding", the defect of contacts sliding at the start of the step that
             re-stick within the step, which is left out of the error: their force is
             linearised on the Coulomb circle for the step and the next step corrects
-            it from the spring it was given. Measured before the sliding contacts'
-            consistent linearisation (with their force pinned for the step)
-            (benchmarks/step_defect.py), that part is flat in dt (0.13-0.18 of the
-            stress from 6e-5 to 2e-3 strain per step at mu = 1, Gamma = 0.01, where
-            6e-5 is converged to 0.15 %) and tells nothing of the bias.
+            it from the spring it was given. Measured (benchmarks/step_defect.py),
+            that part is at most 1e-4 of the stress at Gamma 1 and 100, 6e-4 at
+            mu = 1, Gamma = 0.01, and up to 0.008 (at the step cap) with the Brizmer
+            law at Gamma = 0.01; with the sliding
+            force pinned over the step (before its linearisation on the Coulomb
+            circle) it was 0.13-0.18, flat in dt.
             """
             norm = _cf._safe_norm
             r_len = norm(geom.r)
