@@ -133,6 +133,17 @@ def compiled_evaluate(scene, state=None, positions=None, strain=0.0):
     return ev, state, sim, first
 
 
+def best_ms(fn, repeats: int) -> float:
+    """Best wall time (ms) of ``fn()`` over ``repeats`` calls (the caller blocks on
+    asynchronous results inside ``fn`` and warms up compiled ones first)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
+
+
 def best_in_turns(runs: dict, rounds: int) -> dict:
     """Best wall time (s) of each ``runs[name] = (evaluate, state, sim, ...)``, all timed in
     turns for ``rounds`` rounds, so that a noisy machine slows each alike."""

@@ -16,7 +16,6 @@ Writes results/near_field_direct.{json,md}.
 Usage: python benchmarks/near_field_direct.py [--strain 2] [--repeats 10]
 """
 import argparse
-import time
 
 import jax
 
@@ -27,17 +26,8 @@ import scipy.linalg as sla  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.linalg as spla  # noqa: E402
 
-from _common import write  # noqa: E402
+from _common import best_ms, write  # noqa: E402
 from near_field_preconditioner import lfdem_state, operator_at  # noqa: E402
-
-
-def best_ms(fn, repeats):
-    t = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        t = min(t, time.perf_counter() - t0)
-    return 1e3 * t
 
 
 def main():

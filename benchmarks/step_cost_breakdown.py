@@ -20,6 +20,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
+from _common import best_ms as _best_ms  # noqa: E402
 from _common import implicit_step_parts, write  # noqa: E402
 from jaxsusp import contact_forces as _cf  # noqa: E402
 from jaxsusp import neighbours as _nb  # noqa: E402
@@ -31,14 +32,10 @@ from jaxsusp.simulate import make_simulation  # noqa: E402
 
 
 def best_ms(f, *args, repeats=20):
+    """Best time (ms) of jit(f)(*args), compiled first."""
     f = jax.jit(f)
     jax.block_until_ready(f(*args))
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t)
-    return 1e3 * best
+    return _best_ms(lambda: jax.block_until_ready(f(*args)), repeats)
 
 
 def main():

@@ -175,10 +175,10 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
         rebuilt = jnp.any(nbrs_new.reference_position != state.nbrs.reference_position)
         y = jax.lax.cond(rebuilt, lambda yy: _nb.remap_pair_data(_nb.pairs(state.nbrs), _nb.pairs(nbrs_new), yy, n),
                          lambda yy: yy, y)
-        # The trend of the solution, once there is a previous one (v_guess is 0 only
-        # before the first solve).
+        # The trend of the solution, once there is a previous one (dt_last is 0
+        # before the first step and in checkpoints written without it).
         elapsed = time - state.time
-        trend = jnp.any(state.v_guess != 0) & (elapsed > 0)
+        trend = (state.dt_last > 0) & (elapsed > 0)
         dv_dt = jnp.where(trend, (v - state.v_guess) / jnp.where(trend, elapsed, 1.0), 0.0)
         return SimState(
             u=u, offset=offset, strain=strain, time=time, y=y, nbrs=nbrs_new,

@@ -89,8 +89,7 @@ class SimState:
 jax.tree_util.register_dataclass(
     SimState,
     data_fields=["u", "offset", "strain", "time", "y", "nbrs", "strain_at_build", "v_guess", "dv_dt", "dt_last", "rate",
-                 "s_guess",
-                 "dt_next"],
+                 "s_guess", "dt_next"],
     meta_fields=[],
 )
 

@@ -296,9 +296,10 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             the contact forces linearised over the step (Fn + dt kn d(delta)/dt,
             Ft + dt dFt/dt of contact_forces.tangential_force_rate) and for
             lubrication at the start geometry. The defect is what backward Euler's
-            own equations leave over at the end of the step, per listed pair: the law's force at the end configuration (delta + dt
-            d(delta)/dt, spring y + dt u_t, stick or slip decided there, contacts that
-            open or close within the step included) minus the linearised force, and
+            own equations leave over at the end of the step, per listed pair: the
+            law's force at the end configuration (delta + dt d(delta)/dt, spring
+            y + dt u_t, stick or slip decided there, contacts that open or close
+            within the step included) minus the linearised force, and
             the change of the squeeze resistance 6 pi a_red^2 / gap over the step
             times the approach speed. Each part is summed as force moments without
             signs, sum_c |r_c| |dF_c| / V, over |eta gammadot|. ``cf_lin``: the
@@ -312,9 +313,9 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             it from the spring it was given. Measured (benchmarks/step_defect.py),
             that part is at most 1e-4 of the stress at Gamma 1 and 100, 6e-4 at
             mu = 1, Gamma = 0.01, and up to 0.008 (at the step cap) with the Brizmer
-            law at Gamma = 0.01; with the sliding
-            force pinned over the step (before its linearisation on the Coulomb
-            circle) it was 0.13-0.18, flat in dt.
+            law at Gamma = 0.01; with the sliding force pinned over the step
+            (before its linearisation on the Coulomb circle) it was 0.13-0.18,
+            flat in dt.
             """
             norm = _cf._safe_norm
             r_len = norm(geom.r)
