@@ -10,9 +10,10 @@ results/forward_lfdem_scene.{json,md}. LF-DEM takes about 40 s for this on a
 --step-tol T runs the error-controlled step (make_simulation(step_tol=T)) and
 writes results/forward_lfdem_scene_step_tol_T.{json,md} instead; --tag TAG
 appends _TAG to the name (runs of other code, e.g. PYTHONPATH=<worktree of an
-older commit>, side by side).
+older commit>, side by side); --consistent runs the consistent implicit step
+(load coupling and lubrication at the midpoint; docs/numerics.md).
 
-Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01] [--tag before]
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01] [--consistent] [--tag before]
 """
 import argparse
 import time
@@ -38,11 +39,14 @@ def main():
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     ap.add_argument("--step-tol", type=float, default=None)
     ap.add_argument("--tag", default=None)
+    ap.add_argument("--consistent", action="store_true",
+                    help="make_simulation(load_coupling=True, lubrication_midpoint=True)")
     args = ap.parse_args()
     scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
     x, _ = random_packing(scene)
     t0 = time.perf_counter()
-    sim = make_simulation(scene) if args.step_tol is None else make_simulation(scene, step_tol=args.step_tol)
+    kw = dict(load_coupling=True, lubrication_midpoint=True) if args.consistent else {}
+    sim = make_simulation(scene, **kw) if args.step_tol is None else make_simulation(scene, step_tol=args.step_tol, **kw)
     st = sim.init(x / scene.box_length)
     # Compile on a tiny chunk (a first call of the same jitted function).
     st, cs = sim.advance(st, sim.params, 1e-4)
@@ -77,6 +81,7 @@ def main():
         "strain": args.strain,
         "integrator": args.integrator,
         "step_tol": args.step_tol,
+        "consistent": args.consistent,
         "compile_s": t_compile,
         "wall_s": wall,
         "wall_including_compile_s": wall + t_compile,

@@ -276,6 +276,8 @@ def main():
                     help="make_simulation(compression_fraction=...): the implicit step's contact-compression bound")
     ap.add_argument("--gap-fraction", type=float, default=None, help="make_simulation(gap_fraction=...)")
     ap.add_argument("--step-tol", type=float, default=None, help="make_simulation(step_tol=...): the error-controlled step")
+    ap.add_argument("--consistent", action="store_true",
+                    help="make_simulation(load_coupling=True, lubrication_midpoint=True): the consistent implicit step")
     args = ap.parse_args()
     n = args.n or (100 if args.full else 40)
     strain = args.strain or (1.0 if args.full else 0.3)
@@ -286,6 +288,8 @@ def main():
         todo = [c for c in todo if any(s in c[0] for s in args.only)]
     sim_kw = {k: v for k, v in (("compression_fraction", args.compression_fraction), ("gap_fraction", args.gap_fraction),
                                 ("step_tol", args.step_tol)) if v is not None}
+    if args.consistent:
+        sim_kw.update(load_coupling=True, lubrication_midpoint=True)
     sims = Sims(args.max_steps, **sim_kw)
     t0 = time.perf_counter()
     recs, done = [], {}

@@ -105,8 +105,8 @@ def main():
     if args.sliding_stiffness:
         original = _cf.contact_stiffness
 
-        def with_sliding(geom, cf, params, friction=True):
-            k = original(geom, cf, params, friction)
+        def with_sliding(geom, cf, params, friction=True, load_coupling=False):
+            k = original(geom, cf, params, friction, load_coupling)
             d = jnp.where(cf.closed, cf.delta, 0.0)
             return k._replace(kt=jnp.where(cf.closed, _law.tangential_stiffness(cf.fn, d), 0.0),
                              ks=jnp.zeros_like(k.ks))

@@ -8,6 +8,10 @@ strain:
 - fixed dt (strain per step) down to --ref-dt, the reference (1.6e-5);
 - the automatic step as it is (rules: strain, gaps, elastic compression);
 - the error-controlled step at several step_tol (make_simulation(step_tol=));
+- with --load-coupling, each automatic method again with the load coupling
+  (make_simulation(load_coupling=True)); with --midpoint, again with
+  lubrication at the midpoint, alone and with the coupling
+  (docs/numerics.md "Consistent implicit step");
 - each with cg_tol as given (--cg-tol; the solve's own error is part of
   "converged": benchmarks/solver_tolerance.py shows that it matters at low
   Gamma).
@@ -25,7 +29,7 @@ The reused labels are listed in the output JSON ("reused").
 
 Usage: python benchmarks/step_convergence.py [--scenarios brizmer_0.01 brizmer_1 brizmer_100 constant_0.01]
        [--seeds 1000 1001 1002 1003 1004] [--window 0.25] [--step-tols 1e-2 3e-3 1e-3]
-       [--fixed-dts 2.5e-4 6.25e-5] [--ref-dt 1.6e-5] [--reuse results/step_convergence.json]
+       [--fixed-dts 2.5e-4 6.25e-5] [--ref-dt 1.6e-5] [--load-coupling] [--midpoint] [--consistent-only] [--reuse results/step_convergence.json]
        [--out step_convergence]
 """
 import argparse
@@ -58,9 +62,17 @@ QUANTITIES = ("eta", "mu_mean", "sliding_fraction")
 def methods(args):
     out = [(f"fixed dt {args.ref_dt:g}", dict(dt=args.ref_dt), {})]
     out += [(f"fixed dt {dt:g}", dict(dt=dt), {}) for dt in args.fixed_dts]
-    out += [("automatic (rules)", {}, {})]
-    out += [(f"step_tol {tol:g}", {}, dict(step_tol=tol)) for tol in args.step_tols]
-    return out
+    auto = [("automatic (rules)", {}, {})]
+    auto += [(f"step_tol {tol:g}", {}, dict(step_tol=tol)) for tol in args.step_tols]
+    both = {"load_coupling": True, "lubrication_midpoint": True}
+    variants = [("", {})]
+    if args.load_coupling:
+        variants.append((" + load coupling", {"load_coupling": True}))
+    if args.midpoint:
+        variants += [(" + midpoint", {"lubrication_midpoint": True}), (" + coupling + midpoint", both)]
+    if args.consistent_only:
+        variants = [(" + coupling + midpoint", both)]
+    return out + [(label + suffix, scene_kw, {**kw, **extra}) for suffix, extra in variants for label, scene_kw, kw in auto]
 
 
 def run_window(scene, state, sim_kw, window, cg_tol):
@@ -159,6 +171,14 @@ def main():
     ap.add_argument("--fixed-dts", type=float, nargs="*", default=[2.5e-4, 6.25e-5])
     ap.add_argument("--ref-dt", type=float, default=1.6e-5)
     ap.add_argument("--cg-tol", type=float, default=1e-6)
+    ap.add_argument("--load-coupling", action="store_true",
+                    help="also run every automatic method with the sliding contacts' load coupling "
+                         "(make_simulation(load_coupling=True))")
+    ap.add_argument("--midpoint", action="store_true",
+                    help="also run every automatic method with lubrication at the midpoint, alone and with "
+                         "the load coupling (make_simulation(lubrication_midpoint=True))")
+    ap.add_argument("--consistent-only", action="store_true",
+                    help="run the automatic methods only with both options (--midpoint's last variant)")
     ap.add_argument("--reuse", default=None)
     ap.add_argument("--reuse-labels", nargs="*", default=None,
                     help="method labels taken from --reuse (default: the reference only)")

@@ -179,37 +179,61 @@ class ContactStiffness(NamedTuple):
       |y| = mu Fn / kt).
     s: (P, 3) unit direction of a sliding contact's spring (0 otherwise): the
       direction along which slip carries no extra force.
+    c: (P, 3) load coupling, dFt/d(delta) at a fixed spring (0 everywhere
+      unless contact_stiffness was asked for it): a sticking force -kt y
+      changes with kt(Fn, delta), c = -(d kt/d delta) y; a sliding force
+      -mu(Fn) Fn s with its limit, c = -(d(mu Fn)/dFn) kn s. The tangential
+      force then moves by c d(delta)/dt on top of the slip terms.
     """
 
     kn: jax.Array
     kt: jax.Array
     ks: jax.Array
     s: jax.Array
+    c: jax.Array
 
 
-def contact_stiffness(geom, cf: ContactForces, params, friction: bool = True) -> ContactStiffness:
+def contact_stiffness(geom, cf: ContactForces, params, friction: bool = True,
+                      load_coupling: bool = False) -> ContactStiffness:
     """Spring constants of eqs 2.3/2.8 (derivative) and 2.9/2.10 for the implicit step.
 
     Sticking contacts get the isotropic tangential stiffness kt; sliding ones
     the consistent linearisation of the Coulomb force, kt restricted to the
     directions normal to their spring (ContactStiffness.ks, .s). The size of
-    a sliding force also follows Fn (d(mu Fn)/dFn kn d(delta)/dt along -s), a
-    normal-tangential coupling that would make the operator non-symmetric; it
-    is left out (the size is the start-of-step limit; docs/numerics.md
-    "Implicit contact springs" says why it is not predicted either).
+    a sliding force also follows Fn, d(mu Fn)/dFn kn d(delta)/dt along -s:
+    with ``load_coupling`` (trace time) it is kept (ContactStiffness.kc; the
+    operator is then not symmetric), otherwise the size is the start-of-step
+    limit (docs/numerics.md "Implicit contact springs").
     """
     d = jnp.where(cf.closed, cf.delta, 0.0)
     kn = jnp.where(cf.closed, _law.normal_stiffness(d, params.lc, params.delta_c, params.hr, params.nu), 0.0)
+    z = jnp.zeros_like(kn)
     if not friction:
-        z = jnp.zeros_like(kn)
-        return ContactStiffness(kn, z, z, jnp.zeros_like(geom.n))
+        return ContactStiffness(kn, z, z, jnp.zeros_like(geom.n), jnp.zeros_like(geom.n))
     k_spring = _law.tangential_stiffness(cf.fn, d)
     kt = jnp.where(cf.closed & ~cf.sliding, k_spring, 0.0)
     size = _safe_norm(cf.y)
     on_circle = cf.closed & cf.sliding & (size > 0)
     ks = jnp.where(on_circle, k_spring, 0.0)
     s = jnp.where(on_circle[:, None], cf.y / jnp.where(on_circle, size, 1.0)[:, None], 0.0)
-    return ContactStiffness(kn, kt, ks, s)
+    c = jnp.zeros_like(geom.n)
+    if load_coupling:
+        # Elementwise derivatives as jvps with unit tangents: d kt/d delta along
+        # the normal law, and d(mu Fn)/dFn of the friction law.
+        ones = jnp.ones_like(d)
+        safe_d = jnp.where(cf.closed, d, params.delta_c)
+
+        def spring_stiffness(delta):
+            fn_ = _law.normal_force(delta, params.lc, params.delta_c, params.hr, params.nu)
+            return _law.tangential_stiffness(fn_, delta)
+
+        _, dkt = jax.jvp(spring_stiffness, (safe_d,), (ones,))
+        fn = jnp.where(on_circle, cf.fn, 0.0)
+        _, dlim = jax.jvp(lambda f: params.friction_law.threshold(f, params.lc), (fn,), (ones,))
+        sticking = cf.closed & ~cf.sliding
+        c = jnp.where(sticking[:, None], -dkt[:, None] * cf.y, 0.0)
+        c = jnp.where(on_circle[:, None], -(dlim * kn)[:, None] * s, c)
+    return ContactStiffness(kn, kt, ks, s, c)
 
 
 def normal_velocity(geom, V, gammadot):
@@ -219,11 +243,12 @@ def normal_velocity(geom, V, gammadot):
     return jnp.sum(du * geom.n, -1)
 
 
-def tangential_force_rate(k: ContactStiffness, u_t):
-    """dFt/dt of every pair at tangential contact velocities u_t (P, 3), (P, 3):
-    -kt u_t (sticking), -ks (u_t - s (s . u_t)) (sliding)."""
+def tangential_force_rate(k: ContactStiffness, u_t, w):
+    """dFt/dt of every pair at tangential contact velocities u_t (P, 3) and
+    compression rates w = d(delta)/dt (P,), (P, 3): -kt u_t (sticking),
+    -ks (u_t - s (s . u_t)) (sliding), plus the load coupling c w."""
     along = jnp.sum(k.s * u_t, -1, keepdims=True) * k.s
-    return -k.kt[:, None] * u_t - k.ks[:, None] * (u_t - along)
+    return -k.kt[:, None] * u_t - k.ks[:, None] * (u_t - along) + jnp.asarray(w)[..., None] * k.c
 
 
 def spring_force_rate(geom, k: ContactStiffness, V, gammadot):
@@ -232,8 +257,8 @@ def spring_force_rate(geom, k: ContactStiffness, V, gammadot):
     dFn/dt = kn d(delta)/dt along -n; dFt/dt of tangential_force_rate.
     Linear in (V, gammadot): the implicit step adds dt times this to the forces.
     """
-    rate = -(k.kn * normal_velocity(geom, V, gammadot))[:, None] * geom.n
-    return rate + tangential_force_rate(k, contact_velocity(geom, V, gammadot))
+    w = normal_velocity(geom, V, gammadot)
+    return -(k.kn * w)[:, None] * geom.n + tangential_force_rate(k, contact_velocity(geom, V, gammadot), w)
 
 
 def pair_to_particles(geom, f_i, n_particles: int):
@@ -248,8 +273,9 @@ def pair_to_particles(geom, f_i, n_particles: int):
 
 def stiffness_pair_blocks(geom, k: ContactStiffness, friction: bool = True):
     """Pair blocks of J^T k J on (V_i, V_j), (P, 12, 12): the implicit step's spring
-    term as a resistance (symmetric positive semi-definite), so that it joins the
-    lubrication blocks in one matrix-vector product.
+    term as a resistance (symmetric positive semi-definite; with the load
+    coupling, ContactStiffness.c, a non-symmetric column J_n^T is added), so that
+    it joins the lubrication blocks in one matrix-vector product.
 
     J_n = [n, 0, -n, 0] (d delta/dt); J_t = P_t [I, -a_i [n]x, -I, -a_j [n]x]
     (tangential velocity of the contact points, contact_velocity); the
@@ -275,4 +301,8 @@ def stiffness_pair_blocks(geom, k: ContactStiffness, friction: bool = True):
     sxn = jnp.cross(k.s, n)
     sj = jnp.concatenate([k.s, -geom.a_i[:, None] * sxn, -k.s, -geom.a_j[:, None] * sxn], axis=1)
     tangential = (k.kt + k.ks)[:, None, None] * tt - k.ks[:, None, None] * sj[:, :, None] * sj[:, None, :]
-    return normal + tangential
+    # The load coupling: the force c (J_n V) at the contact point, generalised as
+    # [c, a_i n x c, -c, a_j n x c] (pair_to_particles), enters with a minus sign.
+    nxc = jnp.cross(n, k.c)
+    gc = jnp.concatenate([k.c, geom.a_i[:, None] * nxc, -k.c, geom.a_j[:, None] * nxc], axis=1)
+    return normal + tangential - gc[:, :, None] * jn[:, None, :]

@@ -101,6 +101,7 @@ from . import fcm_pair as _fcm_pair
 from . import hydrodynamics as _hyd
 from . import solve as _solve
 from .hydrodynamics import E_HAT
+from .solve import fgmres
 
 __all__ = ["CoupledInfo", "CoupledSolution", "FarFieldModel", "far_field_model", "fgmres"]
 
@@ -139,99 +140,6 @@ class CoupledSolution(NamedTuple):
 
 def _norm(x):
     return jnp.sqrt(jnp.sum(x * x))
-
-
-def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart: int, max_restarts: int):
-    """Flexible restarted GMRES (Saad 1993) for A x = b, flat vectors.
-
-    Args:
-      matvec: x -> A x, (n,) -> (n,).
-      b: (n,) right-hand side.
-      precondition: r -> (z, counts), z ~ A^-1 r (may vary between calls);
-        counts: int array (any fixed shape) of the preconditioner's own work,
-        summed over the calls.
-      x0: (n,) initial guess, or None: zero, and then, with max_restarts = 1,
-        no product for the initial residual (it is b).
-      rtol: stop when the residual estimate |b - A x| <= rtol |b|.
-      restart: Krylov dimension per cycle (static); max_restarts: cycle cap (static).
-    Returns:
-      (x, iterations, cycles, counts summed). Gram-Schmidt is classical with
-      one re-orthogonalisation (CGS2), vectorised over the masked basis.
-    """
-    n = b.shape[0]
-    b_norm = _norm(b)
-    target = rtol * jnp.where(b_norm > 0, b_norm, 1.0)
-    rows = jnp.arange(restart + 1)
-
-    residual_is_b = x0 is None and max_restarts == 1
-    if x0 is None:
-        x0 = jnp.zeros_like(b)
-
-    def cycle(carry):
-        x, its, cycles, inner, _ = carry
-        r = b if residual_is_b else b - matvec(x)
-        beta = _norm(r)
-        q = r / jnp.where(beta > 0, beta, 1.0)
-        basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(q)
-        zs = jnp.zeros((restart, n), b.dtype)
-        hess = jnp.zeros((restart, restart), b.dtype)  # R factor after the Givens rotations
-        cs = jnp.zeros(restart, b.dtype)
-        sn = jnp.zeros(restart, b.dtype)
-        g = jnp.zeros(restart + 1, b.dtype).at[0].set(beta)
-
-        def cond(c):
-            j, *_, g, _ = c
-            return (j < restart) & (jnp.abs(g[j]) > target)
-
-        def body(c):
-            # q (= basis[j]) is carried rather than sliced out of the basis: a
-            # dynamic slice fused into the spreading would be re-indexed at
-            # every grid node (3x its cost).
-            j, q, basis, zs, hess, cs, sn, g, inner = c
-            z, k = precondition(q)
-            w = matvec(z)
-            mask = rows <= j
-            coef = jnp.where(mask, basis @ w, 0.0)
-            w = w - coef @ basis
-            coef2 = jnp.where(mask, basis @ w, 0.0)
-            w = w - coef2 @ basis
-            h_next = _norm(w)
-            col = (coef + coef2).at[j + 1].set(h_next)
-            q = w / jnp.where(h_next > 0, h_next, 1.0)
-            basis = basis.at[j + 1].set(q)
-
-            def rotate(i, col):
-                a, bb = col[i], col[i + 1]
-                on = i < j
-                col = col.at[i].set(jnp.where(on, cs[i] * a + sn[i] * bb, a))
-                return col.at[i + 1].set(jnp.where(on, -sn[i] * a + cs[i] * bb, bb))
-
-            col = jax.lax.fori_loop(0, restart, rotate, col)
-            a, bb = col[j], col[j + 1]
-            den = jnp.sqrt(a * a + bb * bb)
-            c_j = jnp.where(den > 0, a / jnp.where(den > 0, den, 1.0), 1.0)
-            s_j = jnp.where(den > 0, bb / jnp.where(den > 0, den, 1.0), 0.0)
-            col = col.at[j].set(den).at[j + 1].set(0.0)
-            g = g.at[j + 1].set(-s_j * g[j]).at[j].set(c_j * g[j])
-            return (j + 1, q, basis, zs.at[j].set(z), hess.at[:, j].set(col[:restart]),
-                    cs.at[j].set(c_j), sn.at[j].set(s_j), g, inner + k)
-
-        j, _, _, zs, hess, _, _, g, inner = jax.lax.while_loop(
-            cond, body, (jnp.zeros((), jnp.int32), q, basis, zs, hess, cs, sn, g, inner))
-        active = jnp.arange(restart) < j
-        tri = jnp.where(active[:, None] & active[None, :], hess, jnp.eye(restart, dtype=b.dtype))
-        y = jax.scipy.linalg.solve_triangular(tri, jnp.where(active, g[:restart], 0.0), lower=False)
-        return x + y @ zs, its + j, cycles + 1, inner, jnp.abs(g[j])
-
-    def more(carry):
-        _, _, cycles, _, estimate = carry
-        return (cycles < max_restarts) & (estimate > target)
-
-    zero = jnp.zeros((), jnp.int32)
-    counts = jnp.zeros(jax.eval_shape(precondition, b)[1].shape, jnp.int32)
-    x, its, cycles, inner, _ = jax.lax.while_loop(
-        more, cycle, (x0, zero, zero, counts, jnp.asarray(jnp.inf, b.dtype)))
-    return x, its, cycles, inner
 
 
 @dataclasses.dataclass(frozen=True)

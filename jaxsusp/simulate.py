@@ -102,6 +102,9 @@ def make_simulation(
     preconditioner: str = "block_jacobi",
     cluster_rounds: int = 2,
     step_tol: float | None = None,
+    load_coupling: bool = False,
+    lubrication_midpoint: bool = False,
+    nonsymmetric_solver: str = "bicgstab",
 ):
     """Build the pure functions of a scene.
 
@@ -114,7 +117,8 @@ def make_simulation(
         docs/numerics.md "The velocity solve"), so the default stays 1e-6.
         Derivatives through short runs (inverse) use 1e-9.
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
-        cluster_rounds: the velocity solve (jaxsusp.velocity.SolveSettings).
+        cluster_rounds, load_coupling, lubrication_midpoint,
+        nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
       dt_safety, max_strain_step, gap_fraction, compression_fraction,
         compression_force_fraction, accept_fraction, max_rejections, max_steps,
         step_tol: the automatic step (jaxsusp.step_control.StepSettings, where each is
@@ -127,7 +131,9 @@ def make_simulation(
     elif structure.dt is not None or structure.integrator != "implicit":
         raise ValueError(f"make_simulation(step_tol={step_tol}): the error control is the implicit integrator's "
                          f"with the automatic step (this scene: integrator {structure.integrator!r}, dt {structure.dt})")
-    solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds)
+    solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds,
+                               load_coupling=load_coupling, lubrication_midpoint=lubrication_midpoint,
+                               nonsymmetric_solver=nonsymmetric_solver)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     # The key holds the tolerance in use, given here or by the scene: one program for both.

@@ -13,7 +13,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["SolveInfo", "pcg", "block_jacobi", "cholesky_solve", "with_direct_fallback"]
+__all__ = ["SolveInfo", "pcg", "fgmres", "gmres", "bicgstab", "block_jacobi", "cholesky_solve", "lu_solve", "with_direct_fallback"]
 
 
 class SolveInfo(NamedTuple):
@@ -93,6 +93,167 @@ def pcg(
     return x, SolveInfo(k, res, res <= 10 * tol)
 
 
+def _vnorm(x):
+    return jnp.sqrt(jnp.sum(x * x))
+
+
+def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart: int, max_restarts: int):
+    """Flexible restarted GMRES (Saad 1993) for A x = b, flat vectors.
+
+    Args:
+      matvec: x -> A x, (n,) -> (n,).
+      b: (n,) right-hand side.
+      precondition: r -> (z, counts), z ~ A^-1 r (may vary between calls);
+        counts: int array (any fixed shape) of the preconditioner's own work,
+        summed over the calls.
+      x0: (n,) initial guess, or None: zero, and then, with max_restarts = 1,
+        no product for the initial residual (it is b).
+      rtol: stop when the residual estimate |b - A x| <= rtol |b|.
+      restart: Krylov dimension per cycle (static); max_restarts: cycle cap (static).
+    Returns:
+      (x, iterations, cycles, counts summed). Gram-Schmidt is classical with
+      one re-orthogonalisation (CGS2), vectorised over the masked basis.
+    """
+    n = b.shape[0]
+    b_norm = _vnorm(b)
+    target = rtol * jnp.where(b_norm > 0, b_norm, 1.0)
+    rows = jnp.arange(restart + 1)
+
+    residual_is_b = x0 is None and max_restarts == 1
+    if x0 is None:
+        x0 = jnp.zeros_like(b)
+
+    def cycle(carry):
+        x, its, cycles, inner, _ = carry
+        r = b if residual_is_b else b - matvec(x)
+        beta = _vnorm(r)
+        q = r / jnp.where(beta > 0, beta, 1.0)
+        basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(q)
+        zs = jnp.zeros((restart, n), b.dtype)
+        hess = jnp.zeros((restart, restart), b.dtype)  # R factor after the Givens rotations
+        cs = jnp.zeros(restart, b.dtype)
+        sn = jnp.zeros(restart, b.dtype)
+        g = jnp.zeros(restart + 1, b.dtype).at[0].set(beta)
+
+        def cond(c):
+            j, *_, g, _ = c
+            return (j < restart) & (jnp.abs(g[j]) > target)
+
+        def body(c):
+            # q (= basis[j]) is carried rather than sliced out of the basis: a
+            # dynamic slice fused into the spreading would be re-indexed at
+            # every grid node (3x its cost).
+            j, q, basis, zs, hess, cs, sn, g, inner = c
+            z, k = precondition(q)
+            w = matvec(z)
+            mask = rows <= j
+            coef = jnp.where(mask, basis @ w, 0.0)
+            w = w - coef @ basis
+            coef2 = jnp.where(mask, basis @ w, 0.0)
+            w = w - coef2 @ basis
+            h_next = _vnorm(w)
+            col = (coef + coef2).at[j + 1].set(h_next)
+            q = w / jnp.where(h_next > 0, h_next, 1.0)
+            basis = basis.at[j + 1].set(q)
+
+            def rotate(i, col):
+                a, bb = col[i], col[i + 1]
+                on = i < j
+                col = col.at[i].set(jnp.where(on, cs[i] * a + sn[i] * bb, a))
+                return col.at[i + 1].set(jnp.where(on, -sn[i] * a + cs[i] * bb, bb))
+
+            col = jax.lax.fori_loop(0, restart, rotate, col)
+            a, bb = col[j], col[j + 1]
+            den = jnp.sqrt(a * a + bb * bb)
+            c_j = jnp.where(den > 0, a / jnp.where(den > 0, den, 1.0), 1.0)
+            s_j = jnp.where(den > 0, bb / jnp.where(den > 0, den, 1.0), 0.0)
+            col = col.at[j].set(den).at[j + 1].set(0.0)
+            g = g.at[j + 1].set(-s_j * g[j]).at[j].set(c_j * g[j])
+            return (j + 1, q, basis, zs.at[j].set(z), hess.at[:, j].set(col[:restart]),
+                    cs.at[j].set(c_j), sn.at[j].set(s_j), g, inner + k)
+
+        j, _, _, zs, hess, _, _, g, inner = jax.lax.while_loop(
+            cond, body, (jnp.zeros((), jnp.int32), q, basis, zs, hess, cs, sn, g, inner))
+        active = jnp.arange(restart) < j
+        tri = jnp.where(active[:, None] & active[None, :], hess, jnp.eye(restart, dtype=b.dtype))
+        y = jax.scipy.linalg.solve_triangular(tri, jnp.where(active, g[:restart], 0.0), lower=False)
+        return x + y @ zs, its + j, cycles + 1, inner, jnp.abs(g[j])
+
+    def more(carry):
+        _, _, cycles, _, estimate = carry
+        return (cycles < max_restarts) & (estimate > target)
+
+    zero = jnp.zeros((), jnp.int32)
+    counts = jnp.zeros(jax.eval_shape(precondition, b)[1].shape, jnp.int32)
+    x, its, cycles, inner, _ = jax.lax.while_loop(
+        more, cycle, (x0, zero, zero, counts, jnp.asarray(jnp.inf, b.dtype)))
+    return x, its, cycles, inner
+
+
+def gmres(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array | None = None, tol: float = 1e-8,
+          maxiter: int = 500, restart: int = 40):
+    """Solve A x = b for a general (non-symmetric) A, matrix-free: restarted
+    right-preconditioned GMRES (:func:`fgmres` with a fixed preconditioner).
+
+    Same arguments and SolveInfo as :func:`pcg` (iterations: Krylov vectors
+    built, over all cycles; the residual is recomputed at the end); restart:
+    Krylov dimension per cycle (static, at most maxiter), cycles up to
+    maxiter / restart.
+    """
+    shape = b.shape
+    restart = min(restart, maxiter)
+    flat = lambda f: lambda v: f(v.reshape(shape)).reshape(-1)  # noqa: E731
+    zero = jnp.zeros((), jnp.int32)
+    x, its, _, _ = fgmres(flat(apply_a), b.reshape(-1), lambda r: (flat(precondition)(r), zero),
+                          None if x0 is None else x0.reshape(-1), tol, restart, max(-(-maxiter // restart), 1))
+    x = x.reshape(shape)
+    b_norm = jnp.sqrt(_dot(b, b))
+    r = b - apply_a(x)
+    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
+    return x, SolveInfo(its, res, res <= 10 * tol)
+
+
+def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array | None = None,
+             tol: float = 1e-8, maxiter: int = 500):
+    """Solve A x = b for a general (non-symmetric) A, matrix-free: right-preconditioned
+    BiCGStab (van der Vorst 1992), two products and two preconditioner calls per
+    iteration, short recurrences. Same arguments and SolveInfo as :func:`pcg`
+    (iterations: BiCGStab iterations; the residual is recomputed at the end)."""
+    x = jnp.zeros_like(b) if x0 is None else x0
+    b_norm = jnp.sqrt(_dot(b, b))
+    scale = jnp.where(b_norm > 0, b_norm, 1.0)
+    r = b if x0 is None else b - apply_a(x)
+    r_hat = r
+    safe = lambda d: jnp.where(d != 0, d, 1.0)  # noqa: E731
+    one = jnp.ones((), b.dtype)
+
+    def cond(c):
+        k, x, r, p, v, rho, alpha, omega = c
+        return (k < maxiter) & (jnp.sqrt(_dot(r, r)) > tol * scale)
+
+    def body(c):
+        k, x, r, p, v, rho, alpha, omega = c
+        rho_new = _dot(r_hat, r)
+        beta = (rho_new / safe(rho)) * (alpha / safe(omega))
+        p = r + beta * (p - omega * v)
+        p_hat = precondition(p)
+        v = apply_a(p_hat)
+        alpha = rho_new / safe(_dot(r_hat, v))
+        s = r - alpha * v
+        s_hat = precondition(s)
+        t = apply_a(s_hat)
+        omega = _dot(t, s) / safe(_dot(t, t))
+        x = x + alpha * p_hat + omega * s_hat
+        r = s - omega * t
+        return k + 1, x, r, p, v, rho_new, alpha, omega
+
+    zero = jnp.zeros_like(b)
+    k, x, r, *_ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, zero, zero, one, one, one))
+    r = b - apply_a(x)
+    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / scale, 0.0)
+    return x, SolveInfo(k, res, res <= 10 * tol)
+
+
 def block_jacobi(blocks: jax.Array) -> Callable:
     """Preconditioner from per-particle diagonal blocks.
 
@@ -116,7 +277,17 @@ def cholesky_solve(a: jax.Array, b: jax.Array, tol: float):
     return x, SolveInfo(jnp.zeros((), jnp.int32), res, res <= 10 * tol)
 
 
-def with_direct_fallback(iterative: Callable, dense: Callable, tol: float, member_axis: str | None = None) -> Callable:
+def lu_solve(a: jax.Array, b: jax.Array, tol: float):
+    """Direct solve of A x = b, A (n, n) general, by LU; as :func:`cholesky_solve`."""
+    x = jnp.linalg.solve(a, b.reshape(-1)).reshape(b.shape)
+    b_norm = jnp.sqrt(_dot(b, b))
+    r = b.reshape(-1) - a @ x.reshape(-1)
+    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
+    return x, SolveInfo(jnp.zeros((), jnp.int32), res, res <= 10 * tol)
+
+
+def with_direct_fallback(iterative: Callable, dense: Callable, tol: float, member_axis: str | None = None,
+                         symmetric: bool = True) -> Callable:
     """b, x0 -> (x, SolveInfo, used_direct): the iterative solve, and where it did
     not converge a dense Cholesky solve of the same system (small systems only:
     ``dense()`` builds the (n, n) matrix, in the untaken branch at no cost).
@@ -133,7 +304,7 @@ def with_direct_fallback(iterative: Callable, dense: Callable, tol: float, membe
         failed = ~info.converged
 
         def direct(_):
-            xd, infod = cholesky_solve(dense(), b, tol)
+            xd, infod = (cholesky_solve if symmetric else lu_solve)(dense(), b, tol)
             out = (xd, infod._replace(iterations=info.iterations))
             if member_axis is None:
                 return out

@@ -62,6 +62,18 @@ class SolveSettings:
       field's inner near-field solve always uses block Jacobi.
     member_axis: None, or the vmap axis name of batched members
       (jaxsusp.members sets it; jaxsusp.solve.with_direct_fallback uses it).
+    load_coupling: the implicit step's tangential contact forces follow the
+      load over the step (ContactStiffness.c: a sticking spring's stiffness
+      and a sliding contact's limit mu(Fn) Fn change with delta). The
+      operator is then not symmetric: solved by ``nonsymmetric_solver``
+      ("bicgstab" or "gmres", jaxsusp.solve) with cg_tol and cg_maxiter, the
+      dense fallback by LU. Near field only.
+    lubrication_midpoint: the implicit step's lubrication (and its
+      stresslets) at the midpoint of the step as the warm start predicts it
+      (pairs moved by dt/2 at the guess's velocities, no gap closed by more
+      than half), instead of the start geometry. Near field only.
+    Both are off by default; docs/numerics.md "Consistent implicit step" has
+    what they change (benchmarks/step_convergence.py --midpoint).
     """
 
     cg_tol: float = 1e-6
@@ -71,11 +83,17 @@ class SolveSettings:
     preconditioner: str = "block_jacobi"
     cluster_rounds: int = 2
     member_axis: str | None = None
+    load_coupling: bool = False
+    lubrication_midpoint: bool = False
+    nonsymmetric_solver: str = "bicgstab"
 
     def __post_init__(self):
         if self.preconditioner not in ("block_jacobi", "cluster"):
             raise ValueError(f"SolveSettings: preconditioner = {self.preconditioner!r} is not one of "
                              "'block_jacobi', 'cluster'")
+        if self.nonsymmetric_solver not in ("bicgstab", "gmres"):
+            raise ValueError(f"SolveSettings: nonsymmetric_solver = {self.nonsymmetric_solver!r} is not one of "
+                             "'bicgstab', 'gmres'")
         if not (isinstance(self.cluster_rounds, int) and 1 <= self.cluster_rounds <= 4):
             raise ValueError(f"SolveSettings: cluster_rounds = {self.cluster_rounds!r} must be an integer in 1..4")
 
@@ -112,7 +130,8 @@ class FlowSolver(NamedTuple):
     fft_round_trips: Callable | None
 
 
-def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_dense, settings: SolveSettings):
+def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_dense, settings: SolveSettings,
+                      symmetric: bool = True):
     """CG on the near-field operator ``op`` (drag + lubrication [+ dt springs]).
 
     nf: the lubrication blocks (stresslets come from them); op: the operator
@@ -127,12 +146,18 @@ def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_
     def velocities(b, x0):
         if not iterative_needed:
             return precond(b), _solve.SolveInfo(jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.ones((), bool)), never
-        iterative = lambda b_, x0_: _solve.pcg(apply, b_, precond, x0=x0_, tol=settings.cg_tol,  # noqa: E731
+        if symmetric:
+            iterative = lambda b_, x0_: _solve.pcg(apply, b_, precond, x0=x0_, tol=settings.cg_tol,  # noqa: E731
+                                                   maxiter=settings.cg_maxiter)
+        else:
+            nonsym = _solve.bicgstab if settings.nonsymmetric_solver == "bicgstab" else _solve.gmres
+            iterative = lambda b_, x0_: nonsym(apply, b_, precond, x0=x0_, tol=settings.cg_tol,  # noqa: E731
                                                maxiter=settings.cg_maxiter)
         if direct_dense is None:
             x, info = iterative(b, x0)
             return x, info, never
-        return _solve.with_direct_fallback(iterative, direct_dense, settings.cg_tol, settings.member_axis)(b, x0)
+        return _solve.with_direct_fallback(iterative, direct_dense, settings.cg_tol, settings.member_axis,
+                                           symmetric=symmetric)(b, x0)
 
     def solve(b, g, x0, s0=None):
         v, info, direct = velocities(b, x0)
@@ -207,6 +232,21 @@ def _solve_info(solutions):
     return iterations, residual, converged
 
 
+def _midpoint_geometry(geom, v, g, dt):
+    """The pairs moved by half a step at velocities v (N, 6) and rate g; no gap
+    closes by more than half in the prediction."""
+    dr = v[geom.j, :3] - v[geom.i, :3]
+    dr = dr.at[:, 0].add(g * geom.r[:, 1])
+    r = geom.r + 0.5 * dt * dr
+    dist = jnp.sqrt(jnp.sum(r * r, -1))
+    contact_dist = geom.a_i + geom.a_j
+    floor = contact_dist + 0.5 * geom.gap
+    scale = jnp.where(dist < floor, floor / jnp.where(dist > 0, dist, 1.0), 1.0)
+    r = r * scale[:, None]
+    dist = jnp.maximum(dist, floor)
+    return geom._replace(r=r, dist=dist, n=r / dist[:, None], gap=dist - contact_dist)
+
+
 def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lubrication: bool, gap_cutoff: float,
                   hr: float, stress_control: bool, hydro, ff, settings: SolveSettings,
                   estimate_step_error: bool = False):
@@ -229,6 +269,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
     n, L, volume = radii.shape[0], float(box_length), float(box_length) ** 3
     has_contact, has_friction, lub = contact, friction and contact, lubrication
     use_direct = settings.direct_fallback and n <= 500 and ff is None
+    # The sliding contacts' load coupling makes the implicit operator non-symmetric.
+    coupled = settings.load_coupling and has_friction and ff is None
 
     def range_capacity(state):
         """Static number K of packed pair slots (neighbours.pairs_in_range): a fixed
@@ -258,9 +300,13 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         else:
             cf = None
             f_c = jnp.zeros((n, 6))
-        nf = hydro.assemble(geom)
+        # Lubrication at the step's midpoint as the warm start predicts it
+        # (SolveSettings.lubrication_midpoint), or at its start.
+        midpoint = implicit and lub and ff is None and settings.lubrication_midpoint
+        geom_h = _midpoint_geometry(geom, state.v_guess, state.rate, dt) if midpoint else geom
+        nf = hydro.assemble(geom_h)
         if implicit:
-            k = _cf.contact_stiffness(geom, cf, p, friction=has_friction)
+            k = _cf.contact_stiffness(geom, cf, p, friction=has_friction, load_coupling=coupled)
             # Springs and lubrication in one set of pair blocks: one product per CG iteration.
             springs = dt * _cf.stiffness_pair_blocks(geom, k, friction=has_friction)
             op = _hyd.NearField(geom.i, geom.j, springs, None, None, None) if nf is None else nf._replace(fu=nf.fu + springs)
@@ -285,7 +331,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             fn = cf_.fn + dt * k.kn * _cf.normal_velocity(geom, v, g)
             ft = cf_.ft
             if has_friction:
-                ft = ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(geom, v, g))
+                ft = ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(geom, v, g), _cf.normal_velocity(geom, v, g))
             return cf_._replace(fn=fn, ft=ft)
 
         def step_error(v, g, eta, cf_lin):
@@ -343,8 +389,10 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
                 parts["tangential"] = rel(d_t)
                 parts["sliding"] = rel(jnp.where(cf.sliding & closed_end, norm(ft_law - on_circle), 0.0))
             if lub:
-                change = (_cf.squeeze_resistance(geom, geom.gap - dt * w, p.hr)
-                          - _cf.squeeze_resistance(geom, geom.gap, p.hr))
+                # Lubrication at the midpoint: the error of its predicted gap
+                # against the solved one; at the start: the change over the step.
+                end = geom.gap - (0.5 if midpoint else 1.0) * dt * w
+                change = _cf.squeeze_resistance(geom, end, p.hr) - _cf.squeeze_resistance(geom, geom_h.gap, p.hr)
                 real = geom.mask & (geom.i != geom.j)
                 parts["squeeze"] = rel(jnp.where(real, jnp.abs(change * w), 0.0))
             error = sum(v_ for k_, v_ in parts.items() if k_ != "sliding")
@@ -361,7 +409,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         else:
             dense = (lambda: hydro.dense(op)) if use_direct else None
             solver = near_field_solver(hydro, nf, split_op, precond, iterative_needed=lub or implicit,
-                                       direct_dense=dense, settings=settings)
+                                       direct_dense=dense, settings=settings, symmetric=not (coupled and implicit))
         v, s_h, gammadot, sols = solve_flow(
             solver, f_shear + affine, f_c, p, stress_control=stress_control, volume=volume,
             contact_shear=contact_shear if has_contact else None, v_guess=state.v_guess, s_guess=state.s_guess)

@@ -93,7 +93,8 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
     cf0 = _cf.contact_forces(ev.geom, st.y[jnp.minimum(ev.slots, st.y.shape[0] - 1)], p)
     k = _cf.contact_stiffness(ev.geom, cf0, p)
     fn_lin = cf0.fn + dt * k.kn * _cf.normal_velocity(ev.geom, ev.v, ev.gammadot)
-    ft_lin = cf0.ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(ev.geom, ev.v, ev.gammadot))
+    ft_lin = cf0.ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(ev.geom, ev.v, ev.gammadot),
+                                                   _cf.normal_velocity(ev.geom, ev.v, ev.gammadot))
     lim_lin = p.friction_law.threshold(jnp.maximum(fn_lin, 0.0), p.lc)
     broken = np.asarray(cf0.closed & ((fn_lin < 0) | (jnp.linalg.norm(ft_lin, axis=1) > lim_lin * (1 + 1e-9))))
     assert broken.sum() > 0
@@ -139,7 +140,7 @@ def test_sliding_contacts_are_linearised_on_the_coulomb_circle():
     lin, pinned = [], []
     for h in steps:
         exact = _cf.contact_forces(geom, cf.y + h * u, p).ft
-        lin.append(float(jnp.max(jnp.linalg.norm(exact - (cf.ft + h * _cf.tangential_force_rate(k, u)), axis=1))))
+        lin.append(float(jnp.max(jnp.linalg.norm(exact - (cf.ft + h * _cf.tangential_force_rate(k, u, 0.0)), axis=1))))
         pinned.append(float(jnp.max(jnp.linalg.norm(exact - cf.ft, axis=1))))
     slope_lin = np.polyfit(np.log(steps), np.log(lin), 1)[0]
     slope_pinned = np.polyfit(np.log(steps), np.log(pinned), 1)[0]
@@ -147,7 +148,7 @@ def test_sliding_contacts_are_linearised_on_the_coulomb_circle():
     assert abs(slope_pinned - 1.0) < 0.1, (slope_pinned, pinned)
     assert lin[-1] < 0.02 * pinned[-1]
     # Slip along the spring: no change of force, and none in the linearisation.
-    np.testing.assert_allclose(np.asarray(_cf.tangential_force_rate(k, k.s)), 0.0, atol=1e-12 * float(jnp.max(k.ks)))
+    np.testing.assert_allclose(np.asarray(_cf.tangential_force_rate(k, k.s, 0.0)), 0.0, atol=1e-12 * float(jnp.max(k.ks)))
 
 
 def test_sliding_stiffness_has_finite_derivatives_where_the_spring_vanishes():

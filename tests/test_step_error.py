@@ -1,13 +1,12 @@
 """The error-controlled implicit step (make_simulation(step_tol=...)): the defect
 estimate of jaxsusp.velocity.make_evaluate and the controller of
 jaxsusp.step_control."""
-import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _derivatives import eta_log_lc_derivative
 from jaxsusp import runner as _runner
 from jaxsusp.neighbours import advance_until
 from jaxsusp.packing import random_packing
@@ -81,18 +80,10 @@ def test_forward_derivative_through_error_controlled_steps_matches_finite_differ
     sim = make_simulation(scene, step_tol=0.02, cg_tol=1e-10)
     end = float(st.strain) + 0.01
     _, st, _ = advance_until(sim, st, sim.params, float(st.strain) + 1e-4)  # settles the neighbour capacity
-
-    def eta_of_log_lc(log_lc):
-        _, cs = sim.advance(st, dataclasses.replace(sim.params, lc=jnp.exp(log_lc)), end)
-        return cs.mean["eta"]
-
-    x0 = jnp.log(sim.params.lc)
-    _, tangent = jax.jvp(eta_of_log_lc, (x0,), (jnp.ones_like(x0),))
-    h = 1e-4
-    fd = (float(eta_of_log_lc(x0 + h)) - float(eta_of_log_lc(x0 - h))) / (2 * h)
-    assert np.isfinite(float(tangent))
+    tangent, fd = eta_log_lc_derivative(sim, st, end)
+    assert np.isfinite(tangent)
     assert abs(fd) > 1e-2  # not a trivial pass: eta depends on Lc at Gamma = 1
-    assert abs(float(tangent) - fd) < 1e-4 * abs(fd) + 1e-6, (float(tangent), fd)
+    assert abs(tangent - fd) < 1e-4 * abs(fd) + 1e-6, (tangent, fd)
 
 
 def test_proposed_step_survives_a_checkpoint(sheared):
