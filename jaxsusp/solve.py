@@ -13,7 +13,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["SolveInfo", "pcg", "fgmres", "gmres", "bicgstab", "block_jacobi", "cholesky_solve", "lu_solve", "with_direct_fallback"]
+__all__ = ["SolveInfo", "pcg", "fgmres", "gmres", "bicgstab", "implicit_derivative", "block_jacobi", "cholesky_solve", "lu_solve", "with_direct_fallback"]
 
 
 class SolveInfo(NamedTuple):
@@ -252,6 +252,31 @@ def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Ar
     r = b - apply_a(x)
     res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / scale, 0.0)
     return x, SolveInfo(k, res, res <= 10 * tol)
+
+
+def implicit_derivative(method: Callable, apply_a: Callable, b: jax.Array, precondition: Callable,
+                        x0: jax.Array | None = None, tol: float = 1e-8, maxiter: int = 500):
+    """``method`` (:func:`bicgstab` or :func:`gmres`) with its derivative taken
+    implicitly, dx = A^-1 (db - dA x) (``jax.lax.custom_linear_solve``), not
+    through its iterations: BiCGStab's recurrences near a breakdown give a
+    tangent that overflows where the solution itself is fine. The warm start
+    enters as x = x0 + A^-1 (b - A x0), the correction solved from zero to the
+    same absolute residual (tol |b|). Same SolveInfo as :func:`pcg`."""
+    x0 = jnp.zeros_like(b) if x0 is None else x0
+    r0 = b - apply_a(x0)
+    b_norm, r0_norm = jnp.sqrt(_dot(b, b)), jnp.sqrt(_dot(r0, r0))
+    # The correction's relative target; a constant of the solve (no derivative).
+    rel = jax.lax.stop_gradient(jnp.where(r0_norm > 0, tol * b_norm / jnp.where(r0_norm > 0, r0_norm, 1.0), 1.0))
+
+    def solve(matvec, rhs):
+        x, info = method(matvec, rhs, precondition, x0=None, tol=rel, maxiter=maxiter)
+        return x, info.iterations
+
+    dx, iterations = jax.lax.custom_linear_solve(apply_a, r0, solve, has_aux=True)
+    x = x0 + dx
+    r = b - apply_a(x)
+    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
+    return x, SolveInfo(iterations, res, res <= 10 * tol)
 
 
 def block_jacobi(blocks: jax.Array) -> Callable:

@@ -151,8 +151,8 @@ def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_
                                                    maxiter=settings.cg_maxiter)
         else:
             nonsym = _solve.bicgstab if settings.nonsymmetric_solver == "bicgstab" else _solve.gmres
-            iterative = lambda b_, x0_: nonsym(apply, b_, precond, x0=x0_, tol=settings.cg_tol,  # noqa: E731
-                                               maxiter=settings.cg_maxiter)
+            iterative = lambda b_, x0_: _solve.implicit_derivative(  # noqa: E731
+                nonsym, apply, b_, precond, x0=x0_, tol=settings.cg_tol, maxiter=settings.cg_maxiter)
         if direct_dense is None:
             x, info = iterative(b, x0)
             return x, info, never

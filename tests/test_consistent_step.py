@@ -102,15 +102,22 @@ def test_nonsymmetric_solvers_converge_to_the_dense_solution(method):
 
 
 @pytest.mark.parametrize("method", [_solve.bicgstab, _solve.gmres])
-def test_nonsymmetric_solvers_have_the_solutions_derivative(method):
-    """Forward mode through the loop: d x / d (scale of the diagonal) against differences."""
+@pytest.mark.parametrize("implicit", [False, True])
+def test_nonsymmetric_solvers_have_the_solutions_derivative(method, implicit):
+    """Forward mode, through the loop or implicitly (solve.implicit_derivative, from a
+    warm start): d x / d (scale of the diagonal) against differences."""
     a, b, _, _ = _nonsymmetric_system()
 
     def solution(c):
         m = a + c * jnp.eye(a.shape[0])
         apply = lambda x: (m @ x.reshape(-1)).reshape(x.shape)  # noqa: E731
         blocks = jnp.stack([m[6 * q:6 * q + 6, 6 * q:6 * q + 6] for q in range(m.shape[0] // 6)])
-        x, _ = method(apply, b, _solve.block_jacobi(blocks), tol=1e-13, maxiter=400)
+        if implicit:
+            x, info = _solve.implicit_derivative(method, apply, b, _solve.block_jacobi(blocks), x0=0.5 * b,
+                                                 tol=1e-13, maxiter=400)
+            assert bool(info.converged)
+        else:
+            x, _ = method(apply, b, _solve.block_jacobi(blocks), tol=1e-13, maxiter=400)
         return x
 
     check_grads(solution, (jnp.asarray(0.3),), order=1, modes=["fwd"], eps=1e-5, atol=1e-6, rtol=1e-6)
