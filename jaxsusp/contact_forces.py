@@ -199,16 +199,17 @@ def contact_stiffness(geom, cf: ContactForces, params, friction: bool = True,
 
     Sticking contacts get the isotropic tangential stiffness kt; sliding ones
     the consistent linearisation of the Coulomb force, kt restricted to the
-    directions normal to their spring (ContactStiffness.ks, .s). The size of
-    a sliding force also follows Fn, d(mu Fn)/dFn kn d(delta)/dt along -s:
-    with ``load_coupling`` (trace time) it is kept (ContactStiffness.kc; the
-    operator is then not symmetric), otherwise the size is the start-of-step
-    limit (docs/numerics.md "Implicit contact springs").
+    directions normal to their spring (ContactStiffness.ks, .s). Both forces
+    also follow the load: a sticking one through kt(Fn, delta), a sliding one
+    through its limit mu(Fn) Fn. With ``load_coupling`` (trace time) that is
+    kept (ContactStiffness.c; the operator is then not symmetric), otherwise
+    the stiffness and the limit are those of the start of the step
+    (docs/numerics.md "Consistent implicit step").
     """
     d = jnp.where(cf.closed, cf.delta, 0.0)
     kn = jnp.where(cf.closed, _law.normal_stiffness(d, params.lc, params.delta_c, params.hr, params.nu), 0.0)
-    z = jnp.zeros_like(kn)
     if not friction:
+        z = jnp.zeros_like(kn)
         return ContactStiffness(kn, z, z, jnp.zeros_like(geom.n), jnp.zeros_like(geom.n))
     k_spring = _law.tangential_stiffness(cf.fn, d)
     kt = jnp.where(cf.closed & ~cf.sliding, k_spring, 0.0)

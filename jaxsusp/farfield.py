@@ -101,6 +101,7 @@ from . import fcm_pair as _fcm_pair
 from . import hydrodynamics as _hyd
 from . import solve as _solve
 from .hydrodynamics import E_HAT
+from .solve import _vnorm as _norm
 from .solve import fgmres
 
 __all__ = ["CoupledInfo", "CoupledSolution", "FarFieldModel", "far_field_model", "fgmres"]
@@ -136,10 +137,6 @@ class CoupledSolution(NamedTuple):
     velocity: jax.Array
     stresslets: jax.Array
     info: CoupledInfo
-
-
-def _norm(x):
-    return jnp.sqrt(jnp.sum(x * x))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,6 +33,13 @@ def _dot(a, b):
     return jnp.vdot(a.ravel(), b.ravel())
 
 
+def _report(r, b, iterations, tol):
+    """SolveInfo of residual r for right-hand side b: |r| / |b| (0 when b = 0)."""
+    b_norm = jnp.sqrt(_dot(b, b))
+    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
+    return SolveInfo(iterations, res, res <= 10 * tol)
+
+
 def pcg(
     apply_a: Callable,
     b: jax.Array,
@@ -88,9 +95,7 @@ def pcg(
     if true_residual:
         # Recomputed: the recursive residual drifts in long solves.
         r = b - apply_a(x)
-    res = jnp.sqrt(_dot(r, r)) / scale
-    res = jnp.where(b_norm > 0, res, 0.0)
-    return x, SolveInfo(k, res, res <= 10 * tol)
+    return x, _report(r, b, k, tol)
 
 
 def _vnorm(x):
@@ -207,10 +212,7 @@ def gmres(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array
     x, its, _, _ = fgmres(flat(apply_a), b.reshape(-1), lambda r: (flat(precondition)(r), zero),
                           None if x0 is None else x0.reshape(-1), tol, restart, max(-(-maxiter // restart), 1))
     x = x.reshape(shape)
-    b_norm = jnp.sqrt(_dot(b, b))
-    r = b - apply_a(x)
-    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
-    return x, SolveInfo(its, res, res <= 10 * tol)
+    return x, _report(b - apply_a(x), b, its, tol)
 
 
 def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array | None = None,
@@ -249,9 +251,7 @@ def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Ar
 
     zero = jnp.zeros_like(b)
     k, x, r, *_ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, zero, zero, one, one, one))
-    r = b - apply_a(x)
-    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / scale, 0.0)
-    return x, SolveInfo(k, res, res <= 10 * tol)
+    return x, _report(b - apply_a(x), b, k, tol)
 
 
 def implicit_derivative(method: Callable, apply_a: Callable, b: jax.Array, precondition: Callable,
@@ -274,9 +274,7 @@ def implicit_derivative(method: Callable, apply_a: Callable, b: jax.Array, preco
 
     dx, iterations = jax.lax.custom_linear_solve(apply_a, r0, solve, has_aux=True)
     x = x0 + dx
-    r = b - apply_a(x)
-    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
-    return x, SolveInfo(iterations, res, res <= 10 * tol)
+    return x, _report(b - apply_a(x), b, iterations, tol)
 
 
 def block_jacobi(blocks: jax.Array) -> Callable:
@@ -295,20 +293,14 @@ def cholesky_solve(a: jax.Array, b: jax.Array, tol: float):
     """Direct solve of A x = b, A (n, n) symmetric positive definite, b any shape of
     n entries; SolveInfo with iterations 0 and the true relative residual."""
     x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a), b.reshape(-1)).reshape(b.shape)
-    b_norm = jnp.sqrt(_dot(b, b))
-    r = b.reshape(-1) - a @ x.reshape(-1)
-    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
     # NaN (a failed factorisation) compares False: reported as not converged.
-    return x, SolveInfo(jnp.zeros((), jnp.int32), res, res <= 10 * tol)
+    return x, _report(b.reshape(-1) - a @ x.reshape(-1), b, jnp.zeros((), jnp.int32), tol)
 
 
 def lu_solve(a: jax.Array, b: jax.Array, tol: float):
     """Direct solve of A x = b, A (n, n) general, by LU; as :func:`cholesky_solve`."""
     x = jnp.linalg.solve(a, b.reshape(-1)).reshape(b.shape)
-    b_norm = jnp.sqrt(_dot(b, b))
-    r = b.reshape(-1) - a @ x.reshape(-1)
-    res = jnp.where(b_norm > 0, jnp.sqrt(_dot(r, r)) / jnp.where(b_norm > 0, b_norm, 1.0), 0.0)
-    return x, SolveInfo(jnp.zeros((), jnp.int32), res, res <= 10 * tol)
+    return x, _report(b.reshape(-1) - a @ x.reshape(-1), b, jnp.zeros((), jnp.int32), tol)
 
 
 def with_direct_fallback(iterative: Callable, dense: Callable, tol: float, member_axis: str | None = None,

@@ -269,7 +269,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
     n, L, volume = radii.shape[0], float(box_length), float(box_length) ** 3
     has_contact, has_friction, lub = contact, friction and contact, lubrication
     use_direct = settings.direct_fallback and n <= 500 and ff is None
-    # The sliding contacts' load coupling makes the implicit operator non-symmetric.
+    # The contacts' load coupling makes the implicit operator non-symmetric.
     coupled = settings.load_coupling and has_friction and ff is None
 
     def range_capacity(state):
@@ -328,10 +328,11 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             """Contact forces at the end of the implicit step (those in the balance)."""
             if not implicit:
                 return cf_
-            fn = cf_.fn + dt * k.kn * _cf.normal_velocity(geom, v, g)
+            w = _cf.normal_velocity(geom, v, g)
+            fn = cf_.fn + dt * k.kn * w
             ft = cf_.ft
             if has_friction:
-                ft = ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(geom, v, g), _cf.normal_velocity(geom, v, g))
+                ft = ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(geom, v, g), w)
             return cf_._replace(fn=fn, ft=ft)
 
         def step_error(v, g, eta, cf_lin):
