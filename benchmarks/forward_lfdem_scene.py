@@ -7,13 +7,15 @@ strain per second, CG iterations and peak memory; writes
 results/forward_lfdem_scene.{json,md}. LF-DEM takes about 40 s for this on a
 2-core machine like ours (measured; benchmarks/README.md).
 
---step-tol T runs the error-controlled step (make_simulation(step_tol=T)) and
-writes results/forward_lfdem_scene_step_tol_T.{json,md} instead; --tag TAG
-appends _TAG to the name (runs of other code, e.g. PYTHONPATH=<worktree of an
-older commit>, side by side); --consistent runs the consistent implicit step
-(load coupling and lubrication at the midpoint; docs/numerics.md).
+The scene's default step (step_tol 0.01 with the consistent implicit step,
+docs/numerics.md) unless: --step-tol T runs the error-controlled step at T
+(make_simulation(step_tol=T); results/forward_lfdem_scene_step_tol_T.*);
+--rules runs the step rules without error control and without the consistent
+step's options (the default before 2026-12-18; results/forward_lfdem_scene_rules.*).
+--tag TAG appends _TAG to the name (runs of other code, e.g.
+PYTHONPATH=<worktree of an older commit>, side by side).
 
-Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01] [--consistent] [--tag before]
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01 | --rules] [--tag before]
 """
 import argparse
 import time
@@ -39,14 +41,20 @@ def main():
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     ap.add_argument("--step-tol", type=float, default=None)
     ap.add_argument("--tag", default=None)
-    ap.add_argument("--consistent", action="store_true",
-                    help="make_simulation(load_coupling=True, lubrication_midpoint=True)")
+    ap.add_argument("--rules", action="store_true",
+                    help="the step rules without the consistent step (step_tol 'rules', load_coupling and "
+                         "lubrication_midpoint off)")
     args = ap.parse_args()
+    if args.rules and args.step_tol is not None:
+        ap.error("--rules and --step-tol: give one")
     scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
     x, _ = random_packing(scene)
     t0 = time.perf_counter()
-    kw = dict(load_coupling=True, lubrication_midpoint=True) if args.consistent else {}
-    sim = make_simulation(scene, **kw) if args.step_tol is None else make_simulation(scene, step_tol=args.step_tol, **kw)
+    if args.rules:
+        kw = dict(step_tol="rules", load_coupling=False, lubrication_midpoint=False)
+    else:
+        kw = {} if args.step_tol is None else dict(step_tol=args.step_tol)
+    sim = make_simulation(scene, **kw)
     st = sim.init(x / scene.box_length)
     # Compile on a tiny chunk (a first call of the same jitted function).
     st, cs = sim.advance(st, sim.params, 1e-4)
@@ -81,7 +89,7 @@ def main():
         "strain": args.strain,
         "integrator": args.integrator,
         "step_tol": args.step_tol,
-        "consistent": args.consistent,
+        "rules": args.rules,
         "compile_s": t_compile,
         "wall_s": wall,
         "wall_including_compile_s": wall + t_compile,
@@ -95,7 +103,7 @@ def main():
         "lfdem_reference_s": 40.0,
     }
     table = "| quantity | value |\n|---|---|\n" + "\n".join(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items())
-    name = "forward_lfdem_scene" + ("" if args.step_tol is None else f"_step_tol_{args.step_tol:g}")
+    name = "forward_lfdem_scene" + ("_rules" if args.rules else "" if args.step_tol is None else f"_step_tol_{args.step_tol:g}")
     write(name + ("" if args.tag is None else f"_{args.tag}"), rows, table)
 
 

@@ -275,9 +275,11 @@ def main():
     ap.add_argument("--compression-fraction", type=float, default=None,
                     help="make_simulation(compression_fraction=...): the implicit step's contact-compression bound")
     ap.add_argument("--gap-fraction", type=float, default=None, help="make_simulation(gap_fraction=...)")
-    ap.add_argument("--step-tol", type=float, default=None, help="make_simulation(step_tol=...): the error-controlled step")
-    ap.add_argument("--consistent", action="store_true",
-                    help="make_simulation(load_coupling=True, lubrication_midpoint=True): the consistent implicit step")
+    ap.add_argument("--step-tol", type=float, default=None,
+                    help="make_simulation(step_tol=...): the error-controlled step (default: the scene's, 0.01)")
+    ap.add_argument("--rules", action="store_true",
+                    help="the step rules without the consistent step (step_tol 'rules', load_coupling and "
+                         "lubrication_midpoint off: the default before 2026-12-18)")
     args = ap.parse_args()
     n = args.n or (100 if args.full else 40)
     strain = args.strain or (1.0 if args.full else 0.3)
@@ -288,8 +290,10 @@ def main():
         todo = [c for c in todo if any(s in c[0] for s in args.only)]
     sim_kw = {k: v for k, v in (("compression_fraction", args.compression_fraction), ("gap_fraction", args.gap_fraction),
                                 ("step_tol", args.step_tol)) if v is not None}
-    if args.consistent:
-        sim_kw.update(load_coupling=True, lubrication_midpoint=True)
+    if args.rules:
+        if args.step_tol is not None:
+            ap.error("--rules and --step-tol: give one")
+        sim_kw.update(step_tol="rules", load_coupling=False, lubrication_midpoint=False)
     sims = Sims(args.max_steps, **sim_kw)
     t0 = time.perf_counter()
     recs, done = [], {}

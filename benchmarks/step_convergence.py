@@ -59,18 +59,24 @@ SCENARIOS = {
 QUANTITIES = ("eta", "mu_mean", "sliding_fraction")
 
 
+# Without the consistent step's options (the scene's default has them).
+PLAIN = {"load_coupling": False, "lubrication_midpoint": False}
+
+
 def methods(args):
-    out = [(f"fixed dt {args.ref_dt:g}", dict(dt=args.ref_dt), {})]
-    out += [(f"fixed dt {dt:g}", dict(dt=dt), {}) for dt in args.fixed_dts]
-    auto = [("automatic (rules)", {}, {})]
+    out = [(f"fixed dt {args.ref_dt:g}", dict(dt=args.ref_dt), PLAIN)]
+    out += [(f"fixed dt {dt:g}", dict(dt=dt), PLAIN) for dt in args.fixed_dts]
+    auto = [("automatic (rules)", {"step_tol": "rules"}, {})]
     auto += [(f"step_tol {tol:g}", {}, dict(step_tol=tol)) for tol in args.step_tols]
     both = {"load_coupling": True, "lubrication_midpoint": True}
-    variants = [("", {})]
+    variants = [("", PLAIN)]
     if args.load_coupling:
         variants.append((" + load coupling", {"load_coupling": True}))
     if args.midpoint:
         variants += [(" + midpoint", {"lubrication_midpoint": True}), (" + coupling + midpoint", both)]
     if args.consistent_only:
+        # The rules without the options stay as the baseline (today's steps).
+        out.append(("automatic (rules)", {"step_tol": "rules"}, PLAIN))
         variants = [(" + coupling + midpoint", both)]
     return out + [(label + suffix, scene_kw, {**kw, **extra}) for suffix, extra in variants for label, scene_kw, kw in auto]
 
@@ -113,7 +119,8 @@ def scenario(name, args, reuse):
             break
         scene = base.replace(seed=seed)
         x, _ = random_packing(scene)
-        pre = make_simulation(scene, cg_tol=args.cg_tol)
+        # The rules without the options, as in every run of this script (states comparable across runs).
+        pre = make_simulation(scene.replace(step_tol="rules"), cg_tol=args.cg_tol, **PLAIN)
         _, st, _ = advance_until(pre, pre.init(x / scene.box_length), pre.params, args.preshear)
         for label, scene_kw, sim_kw in methods(args):
             if label in reused:
@@ -178,7 +185,8 @@ def main():
                     help="also run every automatic method with lubrication at the midpoint, alone and with "
                          "the load coupling (make_simulation(lubrication_midpoint=True))")
     ap.add_argument("--consistent-only", action="store_true",
-                    help="run the automatic methods only with both options (--midpoint's last variant)")
+                    help="run the automatic methods only with both options (--midpoint's last variant), "
+                         "and the rules without them as the baseline")
     ap.add_argument("--reuse", default=None)
     ap.add_argument("--reuse-labels", nargs="*", default=None,
                     help="method labels taken from --reuse (default: the reference only)")

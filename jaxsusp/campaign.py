@@ -12,7 +12,7 @@ friction law, N and the far-field flag, each run by several members
     max_strain = 40.0           # extension budget per task (default: strain)
     min_transient = 1.0         # strain always discarded as start-up (default 1)
     seed = 1000                 # the same packings at every point (paired)
-    step_tol = 0.01             # error-controlled step (optional; default: the step rules)
+    step_tol = 0.01             # error-controlled step (optional; default: Scene's, 0.01; "rules": the step rules)
 
     [scene]                     # the base scene: any jaxsusp.Scene key
     phi = 0.45
@@ -46,7 +46,7 @@ import math
 import os
 from typing import Any, Mapping
 
-from .scene import Scene, _as_float, _as_int, read_toml_file
+from .scene import STEP_RULES, Scene, _as_float, _as_int, read_toml_file
 from .scene import _normalise_friction_spec as normalise_friction_spec  # the Scene's own law parser
 
 __all__ = ["AXES", "Campaign", "CampaignError", "Task", "check_record", "law_label"]
@@ -113,8 +113,9 @@ class Campaign:
     name: str = ""
 
     @property
-    def step_tol(self) -> float | None:
-        """The tolerance of the error-controlled step (Scene.step_tol, docs/numerics.md), or None."""
+    def step_tol(self) -> float | str | None:
+        """The tolerance of the error-controlled step (Scene.step_tol, docs/numerics.md):
+        a number, "rules" (the step rules) or None (a fixed step)."""
         return self.base.step_tol
 
     # ------------------------------------------------------------- parsing
@@ -168,7 +169,7 @@ class Campaign:
             raise CampaignError(f"[campaign]: min_transient = {min_transient:g} must lie in [0, strain = {strain:g})")
         seed = _integer("seed", c.get("seed", 1000), 0)
         step_tol = c.get("step_tol")
-        if step_tol is not None:
+        if step_tol is not None and step_tol != STEP_RULES:
             step_tol = _positive("step_tol", step_tol)
         name = c.get("name", "")
         if not isinstance(name, str):
@@ -206,7 +207,7 @@ class Campaign:
                 base_d[axis] = values[0]
         # The task scenes carry step_tol, so their run files resume with it.
         if step_tol is not None and base_d.setdefault("step_tol", step_tol) != step_tol:
-            raise CampaignError(f"[campaign] step_tol = {step_tol:g} and [scene] step_tol = {base_d['step_tol']:g}: "
+            raise CampaignError(f"[campaign] step_tol = {step_tol!r} and [scene] step_tol = {base_d['step_tol']!r}: "
                                 "give it once")
         try:
             base = Scene.from_dict({**base_d, "strain": strain, "seed": seed})
@@ -290,7 +291,8 @@ class Campaign:
         n_pts = len(self.points())
         axes = "; ".join(f"{a}: {', '.join(law_label(v) if a == 'mu' else f'{v:g}' if isinstance(v, float) else str(v) for v in vals)}"
                          for a, vals in self.axes)
-        step = f", step_tol {self.step_tol:g}" if self.step_tol else ", step rules"
+        tol = self.step_tol
+        step = f", step_tol {tol:g}" if isinstance(tol, float) else (", step rules" if tol else ", fixed step")
         target = f", target error {self.target_error:g} (budget {self.max_strain:g} strain)" if self.target_error else ""
         return (f"campaign{' ' + self.name if self.name else ''}: {n_pts} points x {self.members} members = "
                 f"{n_pts * self.members} tasks, {self.strain:g} strain each{target}{step}\n  axes {axes}")

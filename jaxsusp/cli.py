@@ -17,6 +17,16 @@ import sys
 __all__ = ["build_run_parser", "build_sweep_parser", "format_summary", "run_main", "sweep_main"]
 
 
+
+def _step_tol(text):
+    """--step-tol: a number or "rules"."""
+    if text == "rules":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number (e.g. 0.01) nor 'rules'") from None
+
 def format_summary(result) -> str:
     """Plain-text table of a RunResult's block-averaged observables."""
     lines = [
@@ -42,9 +52,9 @@ def build_run_parser(prog: str = "jaxsusp run") -> argparse.ArgumentParser:
     ap.add_argument("scene", help="scene TOML file (see examples/)")
     ap.add_argument("--out", required=True, help="HDF5 run file to write")
     ap.add_argument("--strain", type=float, default=None, help="total strain (default: the scene's)")
-    ap.add_argument("--step-tol", type=float, default=None, metavar="TOL",
-                    help="error-controlled step: each step's error at most TOL of the shear stress, e.g. 0.01 "
-                    "(Scene.step_tol; default: the scene's, else the step rules)")
+    ap.add_argument("--step-tol", type=_step_tol, default=None, metavar="TOL",
+                    help="error-controlled step: each step's error at most TOL of the shear stress, e.g. 0.01, "
+                    "or 'rules' (the step rules only; Scene.step_tol; default: the scene's, 0.01 if not given)")
     ap.add_argument("--resume", action="store_true", help="continue --out from its last checkpoint")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -97,9 +97,11 @@ def project_onto_law(cf: ContactForces, params, friction: bool = True) -> Contac
     The implicit step's forces at the end of the step are linearised
     (Fn + dt kn d(delta)/dt, Ft - dt kt u_t): a contact that opens within the
     step gets Fn < 0, one that starts to slide |Ft| > mu Fn. Fn is clipped at 0
-    and Ft scaled back along itself to the Coulomb limit of the clipped Fn. The
-    springs ``y`` are left as they are (the next step's contact_forces cuts them
-    back from the new geometry). Differentiable (a where on the scale).
+    and Ft scaled back along itself to the Coulomb limit of the clipped Fn; mu
+    becomes mu(Fn) of the clipped load (0 where Fn = 0). The springs ``y`` and
+    the ``closed`` and ``sliding`` flags are left as they are (the next step's
+    contact_forces cuts the springs back from the new geometry).
+    Differentiable (a where on the scale).
     """
     fn = jnp.where(cf.closed, jnp.maximum(cf.fn, 0.0), 0.0)
     if not friction:
@@ -108,7 +110,9 @@ def project_onto_law(cf: ContactForces, params, friction: bool = True) -> Contac
     size = _safe_norm(cf.ft)
     over = size > limit
     scale = jnp.where(over, limit / jnp.where(over, size, 1.0), 1.0)
-    return cf._replace(fn=fn, ft=cf.ft * scale[:, None])
+    loaded = fn > 0
+    mu = jnp.where(loaded, params.friction_law.mu(jnp.where(loaded, fn, params.lc), params.lc), 0.0)
+    return cf._replace(fn=fn, ft=cf.ft * scale[:, None], mu=mu)
 
 
 def pair_mobilities(geom, hr, lubrication: bool):

@@ -5,7 +5,8 @@ docs/physics.md "Stress"): Sigma = 2 eta0 E + (1/V) sum_p S_p (hydrodynamic
 stresslets) + (1/V) sum_contacts r F_c (contact stress, split into its normal
 and tangential parts), so eta = 1 + Sigma^p_12 / gammadot, N1 = Sigma_11 - Sigma_22,
 N2 = Sigma_22 - Sigma_33 (over gammadot). Per-contact means (<mu>, plastic and
-sliding fractions) are weighted by the number of contacts.
+sliding fractions) are weighted by the number of contacts; <mu> pools the
+contacts at the start and at the end of the step (a trapezoid rule).
 
 :class:`Accumulator` is the pytree that a chunk carries: strain-weighted sums of
 every observable (per-contact ones weighted by the contact count too), the
@@ -24,15 +25,21 @@ from .state import OBSERVABLES, PER_CONTACT
 __all__ = ["stress_observables", "Accumulator"]
 
 
-def stress_observables(geom, cf, cf_eff, stresslets, gammadot, p, *, volume: float, n_particles: int) -> dict:
+def stress_observables(geom, cf, cf_eff, stresslets, gammadot, p, *, volume: float, n_particles: int,
+                       mu_end=None) -> dict:
     """Observables of one solved configuration (:data:`jaxsusp.state.OBSERVABLES`).
 
     Args:
       geom: PairGeometry of the K pairs in range; cf: ContactForces at the
-        start of the step (None without contacts); cf_eff: the forces in the
-        balance (end of an implicit step; None without contacts).
+        start of the step (None without contacts); cf_eff: the forces at the
+        end of an implicit step, cut back onto the law (cf itself in an
+        explicit evaluation; None without contacts).
       stresslets: (N, 3, 3) hydrodynamic stresslets of the solved flow.
       gammadot: () shear rate; p: Params.
+      mu_end: None (an explicit evaluation: <mu> at the start), or (touching,
+        mu) of the pairs at the end of an implicit step, (K,) each: the pairs
+        with delta > 0 there (those that close within the step included) and
+        mu at the law's load there.
     Returns:
       dict name -> () value.
     """
@@ -49,7 +56,16 @@ def stress_observables(geom, cf, cf_eff, stresslets, gammadot, p, *, volume: flo
         closed = cf.closed
         n_c = jnp.sum(closed)
         n_c_safe = jnp.maximum(n_c, 1)
-        obs["mu_mean"] = jnp.sum(jnp.where(closed, cf.mu, 0.0)) / n_c_safe
+        mu_sum = jnp.sum(jnp.where(closed, cf.mu, 0.0))
+        if mu_end is None:
+            obs["mu_mean"] = mu_sum / n_c_safe
+        else:
+            # The trapezoid rule over the step: the contacts at its start and at its
+            # end, pooled. A start-point rule is biased under a state-dependent step
+            # (docs/numerics.md "Consistent implicit step").
+            touching, mu_e = mu_end
+            obs["mu_mean"] = (mu_sum + jnp.sum(jnp.where(touching, mu_e, 0.0))) / jnp.maximum(
+                n_c + jnp.sum(touching), 1)
         obs["frac_plastic"] = jnp.sum(closed & (cf_eff.fn > p.lc)) / n_c_safe
         obs["contact_number"] = 2.0 * n_c / n_particles
         obs["sliding_fraction"] = jnp.sum(cf.sliding) / n_c_safe

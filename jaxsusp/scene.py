@@ -68,6 +68,8 @@ __all__ = [
     "PHI_RCP",
     "PHI_MAX",
     "FRICTION_LAWS",
+    "DEFAULT_STEP_TOL",
+    "STEP_RULES",
 ]
 
 _log = logging.getLogger(__name__)
@@ -77,6 +79,12 @@ PHI_RCP = 0.64
 #: Largest phi the packer (:func:`jaxsusp.packing.random_packing`) is documented to
 #: reach with its default gap margin (it converges up to ~0.62 at N = 200-3000).
 PHI_MAX = 0.60
+
+#: Scene.step_tol of the implicit integrator's automatic step when none is given
+#: (docs/numerics.md "Error-controlled step").
+DEFAULT_STEP_TOL = 0.01
+#: Scene.step_tol naming the automatic step's rules without error control.
+STEP_RULES = "rules"
 
 #: Friction-law kinds and the names of their parameters (in spec order).
 FRICTION_LAWS = {
@@ -109,8 +117,9 @@ class Structure:
     neighbour list without lubrication), the physics flags, the resolved
     lubrication cut-off, control ("rate" or "stress"), integrator, dt (fixed
     step in strain, or None), step_tol (error-controlled implicit step, or
-    None), rtol/atol (adaptive), friction_kind (the kind of the friction law:
-    its pytree structure; None without a law).
+    None: the step rules, a fixed step or another integrator), consistent_step
+    (Scene.consistent_step), rtol/atol (adaptive), friction_kind (the kind of
+    the friction law: its pytree structure; None without a law).
     """
 
     n_small: int
@@ -130,6 +139,7 @@ class Structure:
     atol: float
     friction_kind: str | None
     step_tol: float | None = None
+    consistent_step: bool = False
 
     @property
     def n_particles(self) -> int:
@@ -189,15 +199,29 @@ class Scene:
       integrator: "implicit" (default: step with the contact springs treated by
         linearised backward Euler, stable at any stiffness), "euler" (explicit,
         step bounded by the contact stiffness) or "adaptive" (diffrax Tsit5).
-      dt: fixed step in strain units; None = automatic from the stiffness bound.
-      step_tol: None (default: the automatic step's rules), or the tolerance of
-        the error-controlled implicit step
-        (docs/numerics.md "Error-controlled step"): each step's defect against the contact law and the squeeze
-        resistance is held at step_tol of the shear stress. 0.01 keeps eta of
-        the Brizmer law within 1 % of a converged step at Gamma 0.01-100 (the
-        rules: -1 to -5 %), at 2.4-3.7x the steps; constant mu at Gamma 0.01
-        needs 0.003. Implicit integrator only, not with a fixed dt. Each value
-        compiles its own program.
+      dt: fixed step in strain units; None = automatic. A fixed step is taken as
+        given: no gap bound, no rejection at the wall, no error control (for
+        references and the fits' windows; docs/numerics.md "Time integration").
+      step_tol: the tolerance of the error-controlled implicit step
+        (docs/numerics.md "Error-controlled step"): each step's defect against
+        the contact law and the squeeze resistance is held at step_tol of the
+        shear stress. Omitted (None): DEFAULT_STEP_TOL = 0.01 with the implicit
+        integrator and the automatic step, else no error control (a fixed dt
+        or another integrator has none). "rules": the automatic step's rules
+        only (strain, gap and compression bounds; no error estimate). With the
+        consistent step (below), 0.01 keeps eta and <mu> within 1 % of a
+        converged step at Gamma 0.01-100 (Brizmer law and constant mu), at
+        1.0-1.6x the rules' steps (benchmarks/results/step_convergence_trapezoid.md);
+        the rules alone are 1-4 % off at Gamma 100. Each value compiles its own program.
+      consistent_step: the implicit step's linearisation follows the load
+        (True, default): tangential forces grow with the normal load over the
+        step (sticking springs through kt(delta), sliding ones through the
+        Coulomb limit mu(Fn) Fn; a non-symmetric solve) and lubrication is taken
+        at the warm start's predicted midpoint of the step (docs/numerics.md
+        "Consistent implicit step"). False: lubrication at the start of the
+        step and the sliding force pinned at its start-of-step value (a
+        symmetric solve, CG), first order in the load. Implicit integrator only
+        (ignored by the others).
       rtol, atol: tolerances of the adaptive integrator.
       strain: total strain of the run.
       output_every, checkpoint_every, snapshot_every: intervals in strain.
@@ -225,7 +249,8 @@ class Scene:
     lubrication_cutoff: float | None = None
     integrator: str = "implicit"
     dt: float | None = None
-    step_tol: float | None = None
+    step_tol: float | str | None = None
+    consistent_step: bool = True
     rtol: float = 1e-4
     atol: float = 1e-8
     strain: float = 1.0
@@ -245,10 +270,12 @@ class Scene:
                      "rtol", "atol", "strain", "output_every",
                      "checkpoint_every", "snapshot_every"):
             set_(name, _as_float(name, getattr(self, name)))
-        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt", "step_tol", "lubrication_cutoff"):
+        for name in ("box_length", "reduced_shear_rate", "reduced_stress", "dt", "lubrication_cutoff"):
             value = getattr(self, name)
             set_(name, None if value is None else _as_float(name, value))
-        for name in ("lubrication", "contact", "friction", "far_field"):
+        if self.step_tol != STEP_RULES:
+            set_("step_tol", None if self.step_tol is None else _as_float("step_tol", self.step_tol))
+        for name in ("lubrication", "contact", "friction", "far_field", "consistent_step"):
             set_(name, _as_bool(name, getattr(self, name)))
         for name in ("control", "integrator", "sized_by"):
             value = getattr(self, name)
@@ -329,10 +356,18 @@ class Scene:
                 raise ValueError(f"Scene.dt = {self.dt} must be > 0 (or omitted: automatic)")
             if self.dt > self.output_every:
                 raise ValueError(f"Scene.dt = {self.dt} exceeds output_every = {self.output_every}")
-        if self.step_tol is not None:
+        automatic = self.integrator == "implicit" and self.dt is None
+        if self.step_tol is None and automatic:
+            object.__setattr__(self, "step_tol", DEFAULT_STEP_TOL)
+        if self.step_tol == STEP_RULES:
+            if not automatic:
+                raise ValueError(f"Scene.step_tol = {STEP_RULES!r} names the implicit integrator's automatic step; "
+                                 f"integrator = {self.integrator!r}, dt = {self.dt} (omit step_tol)")
+        elif self.step_tol is not None:
             if not 0.0 < self.step_tol < 1.0:
                 raise ValueError(f"Scene.step_tol = {self.step_tol} must lie in (0, 1): the step's error as a "
-                                 "fraction of the shear stress (e.g. 0.01), or omitted (the step rules)")
+                                 f"fraction of the shear stress (e.g. 0.01), {STEP_RULES!r} (the step rules), "
+                                 "or omitted (the default)")
             if self.integrator != "implicit":
                 raise ValueError(f"Scene.step_tol is the implicit integrator's error control; "
                                  f"integrator = {self.integrator!r} (omit step_tol, or use 'implicit')")
@@ -411,7 +446,9 @@ class Scene:
             friction=self.friction, far_field=self.far_field,
             lubrication_cutoff=self.resolved_lubrication_cutoff, control=self.control,
             integrator=self.integrator, dt=self.dt, rtol=self.rtol, atol=self.atol,
-            friction_kind=None if self.mu is None else self.mu[0], step_tol=self.step_tol)
+            friction_kind=None if self.mu is None else self.mu[0],
+            step_tol=None if self.step_tol == STEP_RULES else self.step_tol,
+            consistent_step=self.consistent_step and self.integrator == "implicit")
 
     @property
     def protocol(self) -> Protocol:
@@ -572,6 +609,8 @@ class Scene:
 
         Giving n_particles (box_length) alone switches the sizing to it; the other is
         derived again, as are counts and L after a change of phi or the mixture.
+        Changing dt or integrator without step_tol resets step_tol to the new
+        step's default.
         """
         valid = self.input_keys()
         unknown = sorted(set(changes) - set(valid))
@@ -582,6 +621,10 @@ class Scene:
             base.pop("box_length", None)
         if "box_length" in changes and "n_particles" not in changes:
             base.pop("n_particles", None)
+        if "step_tol" not in changes and ("dt" in changes or "integrator" in changes):
+            # A new step kind takes its own default error control (none for a fixed
+            # step or another integrator), not the old one's.
+            base.pop("step_tol", None)
         base.update(changes)
         return type(self).from_dict(base)
 

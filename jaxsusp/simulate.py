@@ -101,9 +101,9 @@ def make_simulation(
     max_steps: int = 2_000_000,
     preconditioner: str = "block_jacobi",
     cluster_rounds: int = 2,
-    step_tol: float | None = None,
-    load_coupling: bool = False,
-    lubrication_midpoint: bool = False,
+    step_tol: float | str | None = None,
+    load_coupling: bool | None = None,
+    lubrication_midpoint: bool | None = None,
     nonsymmetric_solver: str = "bicgstab",
 ):
     """Build the pure functions of a scene.
@@ -119,25 +119,33 @@ def make_simulation(
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
         cluster_rounds, load_coupling, lubrication_midpoint,
         nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
+        ``load_coupling`` and ``lubrication_midpoint`` None take the scene's
+        Scene.consistent_step; a value given here overrides it.
       dt_safety, max_strain_step, gap_fraction, compression_fraction,
         compression_force_fraction, accept_fraction, max_rejections, max_steps,
         step_tol: the automatic step (jaxsusp.step_control.StepSettings, where each is
         documented with the measurements behind its default). ``step_tol`` None
-        takes the scene's (Scene.step_tol); a value given here overrides it.
+        takes the scene's (Scene.step_tol); a value given here overrides it
+        ("rules": the step rules without error control).
     """
     structure = scene.structure
     if step_tol is None:
         step_tol = structure.step_tol
+    elif step_tol == "rules":
+        step_tol = None
     elif structure.dt is not None or structure.integrator != "implicit":
         raise ValueError(f"make_simulation(step_tol={step_tol}): the error control is the implicit integrator's "
                          f"with the automatic step (this scene: integrator {structure.integrator!r}, dt {structure.dt})")
+    load_coupling = structure.consistent_step if load_coupling is None else bool(load_coupling)
+    lubrication_midpoint = structure.consistent_step if lubrication_midpoint is None else bool(lubrication_midpoint)
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds,
                                load_coupling=load_coupling, lubrication_midpoint=lubrication_midpoint,
                                nonsymmetric_solver=nonsymmetric_solver)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
-    # The key holds the tolerance in use, given here or by the scene: one program for both.
-    core = _compiled(dataclasses.replace(structure, step_tol=step_tol), solve, step)
+    # The key holds the tolerance and the options in use (given here or by the scene;
+    # the options are in ``solve``): one program for both.
+    core = _compiled(dataclasses.replace(structure, step_tol=step_tol, consistent_step=False), solve, step)
     # First-step rate estimate under stress control: Einstein's viscosity.
     rate0 = scene.target_stress / (1 + 2.5 * scene.phi) if structure.control == "stress" else 1.0
     init = functools.partial(core.init, rate0=rate0)

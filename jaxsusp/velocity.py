@@ -67,13 +67,17 @@ class SolveSettings:
       and a sliding contact's limit mu(Fn) Fn change with delta). The
       operator is then not symmetric: solved by ``nonsymmetric_solver``
       ("bicgstab" or "gmres", jaxsusp.solve) with cg_tol and cg_maxiter, the
-      dense fallback by LU. Near field only.
+      dense fallback by LU. The far field's GMRES takes it as it is.
     lubrication_midpoint: the implicit step's lubrication (and its
       stresslets) at the midpoint of the step as the warm start predicts it
       (pairs moved by dt/2 at the guess's velocities, no gap closed by more
-      than half), instead of the start geometry. Near field only.
-    Both are off by default; docs/numerics.md "Consistent implicit step" has
-    what they change (benchmarks/step_convergence.py --midpoint).
+      than half), instead of the start geometry. With the far field, the
+      near-field correction is taken there and FCM at the start positions
+      (FCM's own pair is smooth in the gap; the correction carries the
+      singular squeeze).
+    Both are off here; make_simulation sets them from Scene.consistent_step
+    (on by default). docs/numerics.md "Consistent implicit step" has what
+    they change (benchmarks/step_convergence.py --midpoint).
     """
 
     cg_tol: float = 1e-6
@@ -270,7 +274,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
     has_contact, has_friction, lub = contact, friction and contact, lubrication
     use_direct = settings.direct_fallback and n <= 500 and ff is None
     # The contacts' load coupling makes the implicit operator non-symmetric.
-    coupled = settings.load_coupling and has_friction and ff is None
+    coupled = settings.load_coupling and has_friction
 
     def range_capacity(state):
         """Static number K of packed pair slots (neighbours.pairs_in_range): a fixed
@@ -302,7 +306,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             f_c = jnp.zeros((n, 6))
         # Lubrication at the step's midpoint as the warm start predicts it
         # (SolveSettings.lubrication_midpoint), or at its start.
-        midpoint = implicit and lub and ff is None and settings.lubrication_midpoint
+        midpoint = implicit and lub and settings.lubrication_midpoint
         geom_h = _midpoint_geometry(geom, state.v_guess, state.rate, dt) if midpoint else geom
         nf = hydro.assemble(geom_h)
         if implicit:
@@ -334,6 +338,15 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             if has_friction:
                 ft = ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(geom, v, g), w)
             return cf_._replace(fn=fn, ft=ft)
+
+        def end_loads(v, g):
+            """The law's normal loads at the end configuration of the step, (P,), and
+            which pairs touch there (delta + dt d(delta)/dt > 0: contacts that close
+            within the step included, those that open left out)."""
+            delta_end = cf.delta + dt * _cf.normal_velocity(geom, v, g)
+            closed_end = geom.mask & (delta_end > 0)
+            d_end = jnp.where(closed_end, delta_end, 0.0)
+            return closed_end, d_end, jnp.where(closed_end, _law.normal_force(d_end, p.lc, p.delta_c, p.hr, p.nu), 0.0)
 
         def step_error(v, g, eta, cf_lin):
             """Defect of the linearised implicit step, relative to the shear stress
@@ -370,10 +383,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             rel = lambda size: jnp.where(scale > 0, jnp.sum(r_len * size) / volume / jnp.where(scale > 0, scale, 1.0),  # noqa: E731
                                          0.0)
             w = _cf.normal_velocity(geom, v, g)  # d(delta)/dt = -d(gap)/dt
-            delta_end = cf.delta + dt * w
-            closed_end = geom.mask & (delta_end > 0)
-            d_end = jnp.where(closed_end, delta_end, 0.0)
-            fn_law = jnp.where(closed_end, _law.normal_force(d_end, p.lc, p.delta_c, p.hr, p.nu), 0.0)
+            closed_end, d_end, fn_law = end_loads(v, g)
             parts = dict(normal=rel(jnp.abs(fn_law - cf_lin.fn)))
             if has_friction:
                 u_t = _cf.contact_velocity(geom, v, g)
@@ -424,7 +434,12 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         # solved; they differ only where a contact opens or starts to slide
         # within the step, by O(dt^2) of the linearisation).
         cf_end = _cf.project_onto_law(cf_eff, p, friction=has_friction) if implicit else cf_eff
-        obs = _obs.stress_observables(geom, cf, cf_end, s_h, gammadot, p, volume=volume, n_particles=n)
+        mu_end = None
+        if implicit and has_friction:
+            # <mu> at the end of the step, over the pairs touching there (observables: the trapezoid rule).
+            closed_end, _, fn_end = end_loads(v, gammadot)
+            mu_end = (closed_end, jnp.where(closed_end, p.friction_law.mu(jnp.where(closed_end, fn_end, p.lc), p.lc), 0.0))
+        obs = _obs.stress_observables(geom, cf, cf_end, s_h, gammadot, p, volume=volume, n_particles=n, mu_end=mu_end)
         # Force/torque balance F_h + F_c of the solved velocities, relative to the
         # force scale of the problem (drag, shear forcing, contacts): F_h alone is
         # ~0 without contacts.

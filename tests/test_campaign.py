@@ -90,7 +90,12 @@ def test_expansion_names_seeds_and_laws(tmp_path):
         tol = Campaign.from_toml(_write(tmp_path, text, "tol.toml"))
         assert tol.step_tol == 0.01 and {t.scene.step_tol for t in tol.tasks()} == {0.01}
         assert Campaign.from_record(tol.record()).record() == tol.record()
-    assert {t.scene.step_tol for t in tasks} == {None}
+    assert {t.scene.step_tol for t in tasks} == {0.01}  # the Scene's default
+    rules = Campaign.from_toml(_write(tmp_path, TINY.replace("seed = 1000", 'seed = 1000\nstep_tol = "rules"'),
+                                      "rules.toml"))
+    assert {t.scene.step_tol for t in rules.tasks()} == {"rules"} and "step rules" in rules.describe()
+    assert {t.scene.structure.step_tol for t in rules.tasks()} == {None}
+    assert Campaign.from_record(rules.record()).record() == rules.record()
 
 
 @pytest.mark.parametrize("change, message", [

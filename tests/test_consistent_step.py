@@ -57,6 +57,9 @@ def test_load_coupling_makes_the_tangential_force_second_order_under_compression
     assert abs(slope[False] - 1.0) < 0.1, (slope, err)
     assert err[True][-1] < 0.05 * err[False][-1]
 
+# The rules' linearisation (the scene's default has both options).
+PLAIN = dict(load_coupling=False, lubrication_midpoint=False)
+
 
 def test_coupled_pair_blocks_are_the_spring_rate_and_not_symmetric():
     """The pair blocks with the coupling act on V as minus the rate of the spring
@@ -138,17 +141,18 @@ def test_coupled_step_solves_the_balance_of_its_linearised_forces(sheared):
     the same velocities, and those balance the coupled end-of-step forces."""
     scene, st = sheared
     dt = 2e-3
-    sims = {name: make_simulation(scene, cg_tol=1e-11, cg_maxiter=2000, load_coupling=True, nonsymmetric_solver=name)
+    sims = {name: make_simulation(scene, cg_tol=1e-11, cg_maxiter=2000, load_coupling=True, lubrication_midpoint=False,
+                                  nonsymmetric_solver=name)
             for name in ("bicgstab", "gmres")}
     evs = {name: s.evaluate(st, s.params, dt) for name, s in sims.items()}
-    plain = make_simulation(scene, cg_tol=1e-11, cg_maxiter=2000)
+    plain = make_simulation(scene, cg_tol=1e-11, cg_maxiter=2000, **PLAIN)
     ev_plain = plain.evaluate(st, plain.params, dt)
     assert int(jnp.sum(ev_plain.contacts.sliding & ev_plain.contacts.closed)) > 0, "needs sliding contacts"
     for ev in evs.values():
         assert bool(ev.info["converged"]) and int(ev.info["direct_solves"]) == 0
     scale = float(jnp.max(jnp.abs(evs["bicgstab"].v)))
     np.testing.assert_allclose(np.asarray(evs["gmres"].v), np.asarray(evs["bicgstab"].v), atol=1e-8 * scale)
-    capped = make_simulation(scene, cg_tol=1e-11, cg_maxiter=2, load_coupling=True)
+    capped = make_simulation(scene, cg_tol=1e-11, cg_maxiter=2, load_coupling=True, lubrication_midpoint=False)
     ev_lu = capped.evaluate(st, capped.params, dt)
     assert int(ev_lu.info["direct_solves"]) == 1 and bool(ev_lu.info["converged"])
     np.testing.assert_allclose(np.asarray(ev_lu.v), np.asarray(evs["bicgstab"].v), atol=1e-8 * scale)
@@ -190,8 +194,8 @@ def test_midpoint_lubrication_changes_only_the_implicit_step(sheared):
     solve sees the lubrication at the midpoint, and its squeeze defect is the error of
     the predicted midpoint, which vanishes faster than the change over the step."""
     scene, st = sheared
-    plain = make_simulation(scene, cg_tol=1e-11, step_tol=1.0)
-    mid = make_simulation(scene, cg_tol=1e-11, step_tol=1.0, lubrication_midpoint=True)
+    plain = make_simulation(scene, cg_tol=1e-11, step_tol=1.0, **PLAIN)
+    mid = make_simulation(scene, cg_tol=1e-11, step_tol=1.0, load_coupling=False, lubrication_midpoint=True)
     np.testing.assert_array_equal(np.asarray(plain.evaluate(st, plain.params).v), np.asarray(mid.evaluate(st, mid.params).v))
     # The guess: this state's own solution at a short step, so the prediction is good.
     parts = {"plain": [], "mid": []}
@@ -206,8 +210,10 @@ def test_midpoint_lubrication_changes_only_the_implicit_step(sheared):
     assert float(jnp.max(jnp.abs(ev_p.v - ev_m.v))) > 1e-8
 
 
-@pytest.mark.parametrize("options", [pytest.param(dict(load_coupling=True), marks=pytest.mark.slow),
-                                     pytest.param(dict(lubrication_midpoint=True), marks=pytest.mark.slow),
+@pytest.mark.parametrize("options", [pytest.param(dict(load_coupling=True, lubrication_midpoint=False),
+                                                  marks=pytest.mark.slow),
+                                     pytest.param(dict(load_coupling=False, lubrication_midpoint=True),
+                                                  marks=pytest.mark.slow),
                                      dict(load_coupling=True, lubrication_midpoint=True)])
 def test_forward_derivative_through_consistent_steps_matches_finite_differences(sheared, options):
     """d<eta>/d ln Lc over 0.005 strain of automatic steps: jax.jvp against central differences

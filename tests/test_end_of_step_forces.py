@@ -42,6 +42,10 @@ def test_projection_clips_tension_and_caps_at_coulomb():
     np.testing.assert_array_equal(ft_o[2], ft[2])
     np.testing.assert_allclose(ft_o[3] / size[3], [0, 0, 1.0])
     np.testing.assert_allclose(size[3], limit[3], rtol=1e-12)
+    # mu follows the clipped load: the law's mu where loaded, 0 where the contact opened.
+    mu_o = np.asarray(out.mu)
+    np.testing.assert_allclose(mu_o[1:4], np.asarray(p.friction_law.mu(jnp.asarray(fn_o[1:4]), p.lc)), rtol=1e-12)
+    assert mu_o[0] == 0 and mu_o[4] == 0
 
 
 def test_projection_has_finite_derivatives_at_its_kinks():
@@ -64,7 +68,8 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
     automatic one: the linearised forces would open and slide contacts past the law
     (counted below); what the evaluation returns and averages obeys it."""
     scene = Scene(phi=0.5, n_particles=40, mu=("brizmer",), reduced_shear_rate=0.01, seed=3)
-    sim = make_simulation(scene)
+    # The state of the rules' step (the scene's default step is the consistent one).
+    sim = make_simulation(scene, step_tol="rules", load_coupling=False, lubrication_midpoint=False)
     x, _ = random_packing(scene)
     _, st, _ = advance_until(sim, sim.init(x / scene.box_length), sim.params, 0.2)
     p = sim.params
@@ -98,6 +103,18 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
     lim_lin = p.friction_law.threshold(jnp.maximum(fn_lin, 0.0), p.lc)
     broken = np.asarray(cf0.closed & ((fn_lin < 0) | (jnp.linalg.norm(ft_lin, axis=1) > lim_lin * (1 + 1e-9))))
     assert broken.sum() > 0
+    # <mu> of the step is the trapezoid rule: the contacts at its start and those at
+    # its end configuration (the law's loads there; pairs that close within the step
+    # count, those that open do not), pooled. Here the two ends differ.
+    from jaxsusp import contact as _law
+    c0 = np.asarray(cf0.closed)
+    delta_end = np.asarray(cf0.delta + dt * _cf.normal_velocity(ev.geom, ev.v, ev.gammadot))
+    touching = np.asarray(ev.geom.mask) & (delta_end > 0)
+    fn_end = np.asarray(_law.normal_force(jnp.asarray(delta_end[touching]), p.lc, p.delta_c, p.hr, p.nu))
+    mu_start, mu_end = np.asarray(cf0.mu)[c0], np.asarray(p.friction_law.mu(jnp.asarray(fn_end), p.lc))
+    assert (touching & ~c0).sum() > 0  # pairs that close within the step
+    assert abs(mu_start.mean() - mu_end.mean()) > 1e-3 * mu_start.mean()
+    np.testing.assert_allclose(float(ev.obs["mu_mean"]), np.concatenate([mu_start, mu_end]).mean(), rtol=1e-12)
 
 
 def _sliding_pairs(p, n_pairs=6, seed=0):

@@ -19,7 +19,13 @@ from jaxsusp.friction import brizmer_law, constant
 from jaxsusp.scene import Scene
 
 # One Simulation serves every rate-controlled point below (Gamma enters through Params).
-SCENE = Scene(phi=0.45, n_particles=30, mu=("brizmer",), reduced_shear_rate=1.0, dt=1e-3)
+# The step without the consistent step's options: the gradient checks below
+# compare with central differences at their noise floor (cg_tol / h), and the
+# coupled step's BiCGStab residual (not monotone, unlike CG's) lifts that floor
+# above their 1e-4 (measured 2026-12-18: 3.5e-4 in eta at cg_tol 1e-9; 1.2e-4 in
+# <mu> at 1e-12, where a pair enters the end-of-step set). The consistent step's
+# own forward derivatives are checked in tests/test_consistent_step.py.
+SCENE = Scene(phi=0.45, n_particles=30, mu=("brizmer",), reduced_shear_rate=1.0, dt=1e-3, consistent_step=False)
 GAMMAS = (1.0, 3.0)
 WINDOW, RELAX = 0.03, 0.01
 

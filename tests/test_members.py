@@ -22,8 +22,10 @@ def _states(sim, scene, seeds):
 
 def _assert_same_member(one, batch, m, stats_one, stats_batch):
     """Member m of a batch equals the member run alone: positions, contact history, stats."""
-    # Identical here (measured); the tolerance only allows another CPU's vector code its rounding.
-    close = dict(rtol=1e-12, atol=1e-14)
+    # Round-off apart: identical with CG; with the default step's BiCGStab and LU the
+    # batched reductions round differently, up to 1.3e-12 relative (measured). The
+    # integer counts below must match exactly.
+    close = dict(rtol=1e-10, atol=1e-13)
     for name in ("u", "y", "strain", "offset", "rate", "dt_next"):
         np.testing.assert_allclose(np.asarray(getattr(batch, name))[m], np.asarray(getattr(one, name)),
                                    err_msg=name, **close)
@@ -35,11 +37,12 @@ def _assert_same_member(one, batch, m, stats_one, stats_batch):
 
 def test_batched_members_equal_members_one_by_one():
     """Automatic step: the members take different step counts (the batch runs to the
-    slowest, holding the others), and cg_maxiter = 30 makes CG fail in some solves and
-    not others (CG needs up to ~40-50 iterations here), so the dense fallback is taken
-    by one member where another does not need it. Each batched member still gets
-    exactly its own trajectory, stats and fallback count."""
-    sim = make_simulation(SCENE, cg_maxiter=30)
+    slowest, holding the others), and cg_maxiter = 12 makes the default step's BiCGStab
+    (the coupled, non-symmetric solve) fail in some solves and not others (measured:
+    1, 22 and 1 dense LU fallbacks in 28, 38 and 27 steps), so the dense fallback is
+    taken by one member where another does not need it. Each batched member still
+    gets exactly its own trajectory, stats and fallback count."""
+    sim = make_simulation(SCENE, cg_maxiter=12)
     batch = mb.stack(_states(sim, SCENE, (4, 5, 6)))
     bsim = mb.batched_simulation(sim)
     _, end_b, stats_b = nb.advance_until(bsim, batch, sim.params, 0.05)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsusp.scene import PHI_MAX, Scene
+from jaxsusp.scene import DEFAULT_STEP_TOL, PHI_MAX, Scene
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
 
@@ -278,8 +278,28 @@ def test_lubrication_cutoff_default_follows_the_far_field_switch():
 
 def test_step_tol_is_part_of_the_structure():
     """The error control compiles its own program: its tolerance is in the key."""
+    a = make(step_tol="rules")
+    b = a.replace(step_tol=0.02)
+    assert a.structure.step_tol is None and b.structure.step_tol == 0.02
+    assert a.structure != b.structure and b.structure == a.replace(step_tol=0.02).structure
+    assert b.replace(step_tol="rules").structure == a.structure
+    # Omitted: 0.01 with the automatic implicit step; none with a fixed step or another integrator.
+    assert make().step_tol == DEFAULT_STEP_TOL == 0.01
+    fixed = make().replace(dt=1e-4)
+    assert fixed.step_tol is None and fixed.structure.step_tol is None
+    assert fixed.replace(dt=None).step_tol == 0.01
+    assert make(integrator="euler").step_tol is None and not make(integrator="euler").structure.consistent_step
+    # "rules" survives the file round trip (an omitted step_tol would come back as 0.01).
+    assert Scene.from_toml_string(a.to_toml_string()).step_tol == "rules"
+    with pytest.raises(ValueError, match="rules"):
+        make(dt=1e-4, step_tol="rules")
+    with pytest.raises(ValueError, match="step_tol"):
+        make(step_tol="fast")
+
+
+def test_consistent_step_is_part_of_the_structure():
     a = make()
-    b = a.replace(step_tol=0.01)
-    assert a.structure.step_tol is None and b.structure.step_tol == 0.01
-    assert a.structure != b.structure and b.structure == a.replace(step_tol=0.01).structure
-    assert b.replace(step_tol=None).structure == a.structure
+    assert a.consistent_step and a.structure.consistent_step
+    b = a.replace(consistent_step=False)
+    assert not b.structure.consistent_step and a.structure != b.structure
+    assert Scene.from_toml_string(b.to_toml_string()).consistent_step is False

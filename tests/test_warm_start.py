@@ -16,8 +16,12 @@ from jaxsusp.simulate import make_simulation
 
 @pytest.fixture(scope="module")
 def sheared():
-    """Constant mu = 0.5, phi 0.45, N = 30, Gamma 1, after 0.1 strain (rules' step)."""
-    scene = Scene(phi=0.45, n_particles=30, mu=("constant", 0.5), reduced_shear_rate=1.0, seed=1002)
+    """Constant mu = 0.5, phi 0.45, N = 30, Gamma 1, after 0.1 strain (rules' step, with
+    the consistent step's options: the error control would resolve the overlaps that
+    sim.init(st.u) below makes across the box's boundary, offset reset, in thousands
+    of steps)."""
+    scene = Scene(phi=0.45, n_particles=30, mu=("constant", 0.5), reduced_shear_rate=1.0, seed=1002,
+                  step_tol="rules")
     x, _ = random_packing(scene)
     sim = make_simulation(scene, cg_tol=1e-10)
     _, st, _ = advance_until(sim, sim.init(x / scene.box_length), sim.params, 0.1)
