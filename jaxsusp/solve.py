@@ -8,6 +8,7 @@ The loop is a ``lax.while_loop``: forward-mode differentiation (``jax.jvp``,
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable, NamedTuple
 
 import jax
@@ -216,11 +217,12 @@ def gmres(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array
 
 
 def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array | None = None,
-             tol: float = 1e-8, maxiter: int = 500):
+             tol: float = 1e-8, maxiter: int = 500, true_residual: bool = True):
     """Solve A x = b for a general (non-symmetric) A, matrix-free: right-preconditioned
     BiCGStab (van der Vorst 1992), two products and two preconditioner calls per
     iteration, short recurrences. Same arguments and SolveInfo as :func:`pcg`
-    (iterations: BiCGStab iterations; the residual is recomputed at the end)."""
+    (iterations: BiCGStab iterations; with ``true_residual`` the residual is
+    recomputed at the end, one product more, else the recurrence's is reported)."""
     x = jnp.zeros_like(b) if x0 is None else x0
     b_norm = jnp.sqrt(_dot(b, b))
     scale = jnp.where(b_norm > 0, b_norm, 1.0)
@@ -251,7 +253,7 @@ def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Ar
 
     zero = jnp.zeros_like(b)
     k, x, r, *_ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, zero, zero, one, one, one))
-    return x, _report(b - apply_a(x), b, k, tol)
+    return x, _report(b - apply_a(x) if true_residual else r, b, k, tol)
 
 
 def implicit_derivative(method: Callable, apply_a: Callable, b: jax.Array, precondition: Callable,
@@ -268,8 +270,12 @@ def implicit_derivative(method: Callable, apply_a: Callable, b: jax.Array, preco
     # The correction's relative target; a constant of the solve (no derivative).
     rel = jax.lax.stop_gradient(jnp.where(r0_norm > 0, tol * b_norm / jnp.where(r0_norm > 0, r0_norm, 1.0), 1.0))
 
+    # The correction's own residual is not reported (the report below recomputes
+    # the whole solve's), so BiCGStab skips its extra product.
+    inner = functools.partial(method, true_residual=False) if method is bicgstab else method
+
     def solve(matvec, rhs):
-        x, info = method(matvec, rhs, precondition, x0=None, tol=rel, maxiter=maxiter)
+        x, info = inner(matvec, rhs, precondition, x0=None, tol=rel, maxiter=maxiter)
         return x, info.iterations
 
     dx, iterations = jax.lax.custom_linear_solve(apply_a, r0, solve, has_aux=True)

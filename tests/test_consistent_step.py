@@ -102,6 +102,13 @@ def test_nonsymmetric_solvers_converge_to_the_dense_solution(method):
     assert float(jnp.max(jnp.abs(x))) == 0 and bool(info.converged)
     _, capped = method(apply, b, pre, tol=1e-14, maxiter=2 if method is _solve.bicgstab else 1)
     assert not bool(capped.converged)
+    if method is _solve.bicgstab:
+        # Without the final product: the same iterate, the recurrence's residual
+        # (equal to the true one up to round-off at this tolerance).
+        x_t, info_t = method(apply, b, pre, tol=1e-10, maxiter=300)
+        x_r, info_r = method(apply, b, pre, tol=1e-10, maxiter=300, true_residual=False)
+        np.testing.assert_array_equal(np.asarray(x_r), np.asarray(x_t))
+        assert float(info_r.residual) <= 1e-10 and abs(float(info_r.residual) - float(info_t.residual)) < 1e-11
 
 
 @pytest.mark.parametrize("method", [_solve.bicgstab, _solve.gmres])
