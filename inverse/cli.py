@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 
 import jax
@@ -218,13 +219,17 @@ def main(argv=None) -> int:
 
 
 def calibrate_main(argv=None) -> int:
-    """``jaxsusp calibrate DIR --out PRIOR.json``: the closure constants of a campaign directory.
+    """``jaxsusp calibrate DIR [DIR ...] --out PRIOR.json``: the closure constants of
+    campaign directories, their points pooled (e.g. a constant-mu campaign for
+    Table 3 and a Brizmer campaign for the stress scale).
 
     Exit status 0, or 2 (not a campaign directory, nothing finished, nothing to fit)."""
     ap = argparse.ArgumentParser(prog="jaxsusp calibrate", description="Fit the closure's constants (eq. 3.1 per mu, "
                                  "Table 3, the stress scale) to a campaign written by `jaxsusp sweep`, and write "
                                  "them as a closure prior for `jaxsusp fit --closure-prior`.")
-    ap.add_argument("campaign_dir", help="campaign directory (jaxsusp sweep --out)")
+    ap.add_argument("campaign_dir", nargs="+",
+                    help="campaign directories (jaxsusp sweep --out); their points are fitted together, so a "
+                         "Brizmer campaign's stress scale uses a constant-mu campaign's Table 3")
     ap.add_argument("--out", required=True, help="closure prior JSON to write")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -237,21 +242,27 @@ def calibrate_main(argv=None) -> int:
         print(f"jaxsusp calibrate: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
+    if len(set(map(os.path.realpath, args.campaign_dir))) < len(args.campaign_dir):
+        return fail("a campaign directory is given twice: its points would count twice")
     try:
-        campaign, _, points = load_directory(args.campaign_dir)
-        cal = calibrate_campaign(points)
+        loaded = [load_directory(d) for d in args.campaign_dir]
+        campaigns = [c for c, _, _ in loaded]
+        cal = calibrate_campaign([p for _, _, pts in loaded for p in pts])
     except (CampaignError, ValueError, OSError) as e:
         return fail(str(e))
-    print(campaign.describe())
+    for campaign in campaigns:
+        print(campaign.describe())
     print(cal.summary())
+    source = "; ".join(f"{d}: {c.describe().splitlines()[0]}" for d, c in zip(args.campaign_dir, campaigns))
     try:
-        prior = campaign_prior(cal, f"jaxsusp calibrate {args.campaign_dir}: {campaign.describe().splitlines()[0]}")
+        prior = campaign_prior(cal, f"jaxsusp calibrate {source}")
     except ValueError as e:
         return fail(str(e))
     from .jsonio import json_number
 
     per_mu = [{k: json_number(v) if isinstance(v, float) else v for k, v in row.items()} for row in cal.per_mu]
-    extra = {"per_mu": per_mu, "campaign": campaign.record(), "notes": list(cal.notes),
+    records = [c.record() for c in campaigns]
+    extra = {"per_mu": per_mu, "campaign": records[0] if len(records) == 1 else records, "notes": list(cal.notes),
              "table3_chi2": json_number(cal.table3_chi2), "table3_dof": cal.table3_dof,
              "closure_used": cal.closure_used, "points_used": len(cal.points)}
     try:

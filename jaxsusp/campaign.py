@@ -46,7 +46,7 @@ import math
 import os
 from typing import Any, Mapping
 
-from .scene import STEP_RULES, Scene, _as_float, _as_int, read_toml_file
+from .scene import STEP_RULES, Scene, _as_float, _as_int, read_toml_file, stored_scene_keys
 from .scene import _normalise_friction_spec as normalise_friction_spec  # the Scene's own law parser
 
 __all__ = ["AXES", "Campaign", "CampaignError", "Task", "check_record", "law_label"]
@@ -285,6 +285,10 @@ class Campaign:
         if name:
             camp["name"] = name
         scene = {k: v for k, v in record["scene"].items() if k not in ("strain", "seed")}
+        if camp.get("step_tol") is not None:
+            scene.setdefault("step_tol", camp["step_tol"])
+        # A record written before the consistent step became the default keeps its step.
+        scene = stored_scene_keys(scene)
         return cls.from_dict({"campaign": camp, "scene": scene, "axes": {a: v for a, v in record["axes"]}})
 
     def describe(self) -> str:

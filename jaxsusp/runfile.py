@@ -342,7 +342,7 @@ class RunFile:
 
     @property
     def scene(self) -> Scene:
-        return Scene.from_toml_string(_py(self._h5.attrs["scene_toml"]))
+        return Scene.from_stored_toml_string(_py(self._h5.attrs["scene_toml"]))
 
     @property
     def jaxsusp_version(self) -> str:

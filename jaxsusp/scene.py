@@ -576,18 +576,30 @@ class Scene:
     @classmethod
     def from_toml_string(cls, text: str) -> "Scene":
         """Parse a flat TOML document (see :meth:`to_toml_string`); a leading UTF-8 BOM is ignored."""
-        if text.startswith("\ufeff"):
-            text = text[1:]
-        try:
-            d = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"Scene: invalid TOML: {err}") from err
-        return cls.from_dict(d)
+        return cls.from_dict(_parse_toml(text))
+
+    @classmethod
+    def from_stored_toml_string(cls, text: str) -> "Scene":
+        """:meth:`from_stored` of a TOML document (a run file's ``scene_toml``)."""
+        return cls.from_stored(_parse_toml(text))
 
     @classmethod
     def from_toml(cls, path) -> "Scene":
         """Read a scene file (flat TOML, keys as :meth:`input_keys`)."""
         return cls.from_dict(read_toml_file(path, "Scene: "))
+
+    @classmethod
+    def from_stored(cls, d: Mapping[str, Any]) -> "Scene":
+        """A scene as a run file or a campaign record stored it (:meth:`to_dict`).
+
+        Written before the consistent step became the default (2026-12-18), a
+        stored scene has no ``consistent_step`` key, and it ran without the
+        consistent step and, with the implicit automatic step and no
+        ``step_tol``, with the step rules. Read so, it keeps meaning what it ran
+        (a resume with today's defaults is then refused as another scene, not
+        silently mixed). A scene that has the key is read as it is.
+        """
+        return cls.from_dict(stored_scene_keys(d))
 
     @property
     def resolved_lubrication_cutoff(self) -> float:
@@ -630,6 +642,27 @@ class Scene:
 
 
 # ---------------------------------------------------------------- helpers
+def stored_scene_keys(d: Mapping[str, Any]) -> dict:
+    """The keys of a stored scene (Scene.from_stored) with what a scene stored before
+    the consistent step became the default ran: consistent_step False, and the step
+    rules where it had the implicit automatic step and no step_tol."""
+    d = dict(d)
+    if "consistent_step" not in d:
+        d["consistent_step"] = False
+        if d.get("integrator", "implicit") == "implicit" and d.get("dt") is None:
+            d.setdefault("step_tol", STEP_RULES)
+    return d
+
+
+def _parse_toml(text: str) -> dict:
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"Scene: invalid TOML: {err}") from err
+
+
 def read_toml_file(path, what: str = "") -> dict:
     """Parse a TOML file; a UTF-8 byte-order mark (editors on Windows write one) is
     accepted. ValueError names ``what`` and the file for text that is not UTF-8 or not TOML."""

@@ -384,6 +384,11 @@ def test_calibrate_command_on_a_campaign_directory(serial_campaign, tmp_path, ca
     assert code == 2 and "stress scale" in captured.out + captured.err and not prior.exists()
     assert jaxsusp_main(["calibrate", str(tmp_path), "--out", str(prior)]) == 2
     assert "not a campaign directory" in capsys.readouterr().err
+    # Several directories pool their points; the same one twice would count them twice.
+    assert jaxsusp_main(["calibrate", str(out), str(out) + "/", "--out", str(prior)]) == 2
+    assert "given twice" in capsys.readouterr().err and not prior.exists()
+    assert jaxsusp_main(["calibrate", str(out), str(tmp_path), "--out", str(prior)]) == 2
+    assert "not a campaign directory" in capsys.readouterr().err
 
 
 def test_a_run_file_open_for_writing_is_listed_as_running(tmp_path):

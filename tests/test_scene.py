@@ -297,6 +297,23 @@ def test_step_tol_is_part_of_the_structure():
         make(step_tol="fast")
 
 
+def test_a_scene_stored_before_the_consistent_default_keeps_its_step():
+    """Run files and campaign records written before 2026-12-18 have neither
+    consistent_step nor (with the step rules) step_tol: read back, they mean the
+    step they ran, not today's default; a scene stored since is read as it is."""
+    new = make()
+    assert Scene.from_stored(new.to_dict()) == new
+    old = {k: v for k, v in new.to_dict().items() if k not in ("consistent_step", "step_tol")}
+    legacy = Scene.from_stored(old)
+    assert legacy.step_tol == "rules" and legacy.consistent_step is False
+    assert Scene.from_dict(old) == new  # a scene file without them takes the defaults
+    tol = Scene.from_stored(dict(old, step_tol=0.02))
+    assert tol.step_tol == 0.02 and tol.consistent_step is False
+    fixed = Scene.from_stored(dict(old, dt=1e-4))
+    assert fixed.step_tol is None and fixed.dt == 1e-4
+    assert Scene.from_stored_toml_string(legacy.to_toml_string()) == legacy
+
+
 def test_consistent_step_is_part_of_the_structure():
     a = make()
     assert a.consistent_step and a.structure.consistent_step
