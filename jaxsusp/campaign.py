@@ -285,8 +285,6 @@ class Campaign:
         if name:
             camp["name"] = name
         scene = {k: v for k, v in record["scene"].items() if k not in ("strain", "seed")}
-        if camp.get("step_tol") is not None:
-            scene.setdefault("step_tol", camp["step_tol"])
         # A record written before the consistent step became the default keeps its step.
         scene = stored_scene_keys(scene)
         return cls.from_dict({"campaign": camp, "scene": scene, "axes": {a: v for a, v in record["axes"]}})

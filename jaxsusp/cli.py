@@ -17,7 +17,6 @@ import sys
 __all__ = ["build_run_parser", "build_sweep_parser", "format_summary", "run_main", "sweep_main"]
 
 
-
 def _step_tol(text):
     """--step-tol: a number or "rules"."""
     if text == "rules":
@@ -26,6 +25,7 @@ def _step_tol(text):
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is neither a number (e.g. 0.01) nor 'rules'") from None
+
 
 def format_summary(result) -> str:
     """Plain-text table of a RunResult's block-averaged observables."""

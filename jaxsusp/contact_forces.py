@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from . import contact as _law
 from .hydrodynamics import OMEGA_HAT
 
-__all__ = ["ContactForces", "contact_forces", "project_onto_law", "pair_mobilities", "squeeze_resistance",
-           "particle_forces", "contact_velocity", "contact_stress"]
+__all__ = ["ContactForces", "contact_forces", "project_onto_law", "friction_coefficient", "pair_mobilities",
+           "squeeze_resistance", "particle_forces", "contact_velocity", "contact_stress"]
 
 
 class ContactForces(NamedTuple):
@@ -110,9 +110,14 @@ def project_onto_law(cf: ContactForces, params, friction: bool = True) -> Contac
     size = _safe_norm(cf.ft)
     over = size > limit
     scale = jnp.where(over, limit / jnp.where(over, size, 1.0), 1.0)
-    loaded = fn > 0
-    mu = jnp.where(loaded, params.friction_law.mu(jnp.where(loaded, fn, params.lc), params.lc), 0.0)
-    return cf._replace(fn=fn, ft=cf.ft * scale[:, None], mu=mu)
+    return cf._replace(fn=fn, ft=cf.ft * scale[:, None], mu=friction_coefficient(params, fn, fn > 0))
+
+
+def friction_coefficient(params, fn, loaded):
+    """mu(Fn) of the friction law where ``loaded`` (P,) bool, 0 elsewhere, (P,); mu is
+    evaluated at the safe load Lc where not loaded (the Brizmer mu diverges at 0)."""
+    law = params.friction_law
+    return jnp.where(loaded, law.mu(jnp.where(loaded, fn, params.lc), params.lc), 0.0)
 
 
 def pair_mobilities(geom, hr, lubrication: bool):

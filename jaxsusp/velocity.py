@@ -348,7 +348,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             d_end = jnp.where(closed_end, delta_end, 0.0)
             return closed_end, d_end, jnp.where(closed_end, _law.normal_force(d_end, p.lc, p.delta_c, p.hr, p.nu), 0.0)
 
-        def step_error(v, g, eta, cf_lin):
+        def step_error(v, g, eta, cf_lin, ends):
             """Defect of the linearised implicit step, relative to the shear stress
             (docs/numerics.md "Error-controlled step").
 
@@ -363,7 +363,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             the change of the squeeze resistance 6 pi a_red^2 / gap over the step
             times the approach speed. Each part is summed as force moments without
             signs, sum_c |r_c| |dF_c| / V, over |eta gammadot|. ``cf_lin``: the
-            linearised end-of-step forces, effective(cf, v, g).
+            linearised end-of-step forces, effective(cf, v, g); ``ends``:
+            end_loads(v, g).
 
             Returns (error, parts): error = normal + tangential + squeeze, the
             relative stress error the step's velocities answer to; parts also holds
@@ -383,7 +384,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             rel = lambda size: jnp.where(scale > 0, jnp.sum(r_len * size) / volume / jnp.where(scale > 0, scale, 1.0),  # noqa: E731
                                          0.0)
             w = _cf.normal_velocity(geom, v, g)  # d(delta)/dt = -d(gap)/dt
-            closed_end, d_end, fn_law = end_loads(v, g)
+            closed_end, d_end, fn_law = ends
             parts = dict(normal=rel(jnp.abs(fn_law - cf_lin.fn)))
             if has_friction:
                 u_t = _cf.contact_velocity(geom, v, g)
@@ -434,11 +435,13 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         # solved; they differ only where a contact opens or starts to slide
         # within the step, by O(dt^2) of the linearisation).
         cf_end = _cf.project_onto_law(cf_eff, p, friction=has_friction) if implicit else cf_eff
+        # The law's state at the end of the step: the error estimate and <mu> share it.
+        ends = end_loads(v, gammadot) if implicit and (has_friction or estimate_step_error) else None
         mu_end = None
         if implicit and has_friction:
             # <mu> at the end of the step, over the pairs touching there (observables: the trapezoid rule).
-            closed_end, _, fn_end = end_loads(v, gammadot)
-            mu_end = (closed_end, jnp.where(closed_end, p.friction_law.mu(jnp.where(closed_end, fn_end, p.lc), p.lc), 0.0))
+            closed_end, _, fn_end = ends
+            mu_end = (closed_end, _cf.friction_coefficient(p, fn_end, closed_end))
         obs = _obs.stress_observables(geom, cf, cf_end, s_h, gammadot, p, volume=volume, n_particles=n, mu_end=mu_end)
         # Force/torque balance F_h + F_c of the solved velocities, relative to the
         # force scale of the problem (drag, shear forcing, contacts): F_h alone is
@@ -452,7 +455,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         info = dict(iterations=iters, residual=resid, converged=conv, balance=bal, min_gap_over_hr=min_gap,
                     n_contacts=n_c, range_overflow=range_overflow, step_error=jnp.zeros(()))
         if implicit and estimate_step_error:
-            info["step_error"], parts = step_error(v, gammadot, obs["eta"], cf_eff)
+            info["step_error"], parts = step_error(v, gammadot, obs["eta"], cf_eff, ends)
             info.update({"step_error_" + key: value for key, value in parts.items()})
         direct = [s.direct for s in sols] if use_direct else []
         info["direct_solves"] = sum(d.astype(jnp.int32) for d in direct) if direct else jnp.zeros((), jnp.int32)
