@@ -156,3 +156,48 @@ def best_in_turns(runs: dict, rounds: int) -> dict:
             jax.block_until_ready(ev(st, sim.params).v)
             best[name] = min(best[name], time.perf_counter() - t0)
     return best
+
+
+def interleaved_chunk_times(scene, settings: list, preshear: float, chunk: float, repeats: int) -> list:
+    """ms per step of one chunk of strain, with one simulation per entry of ``settings``
+    (keyword dicts of make_simulation), timed in turns from the same state.
+
+    The scene's packing is sheared ``preshear`` with the first simulation; each
+    simulation is compiled on the chunk once, then the chunk (``chunk`` strain from
+    that state) is run ``repeats`` times per simulation, interleaved, so that a
+    slow spell of a shared machine hits all of them. Returns one dict per entry:
+    ms_best, ms_q25, ms_median (ms per step), and the chunk's steps, iterations
+    (total; max_iterations: the largest of one solve), direct_solves, eta and the
+    list's slots at its end (more than at the start: a capacity overflowed)."""
+    import jax
+    import numpy as np
+
+    from jaxsusp.neighbours import advance_until
+    from jaxsusp.packing import random_packing
+    from jaxsusp.simulate import make_simulation
+
+    x, _ = random_packing(scene)
+    sims = [make_simulation(scene, **kw) for kw in settings]
+    st = sims[0].init(x / scene.box_length)
+    _, st, _ = advance_until(sims[0], st, sims[0].params, preshear)
+    jax.block_until_ready(st.u)
+    s0 = float(st.strain)
+    times = [[] for _ in sims]
+    info = [None] * len(sims)
+    for sim in sims:                                            # compile
+        jax.block_until_ready(advance_until(sim, st, sim.params, s0 + chunk)[1].u)
+    for _ in range(repeats):
+        for k, sim in enumerate(sims):
+            t0 = time.perf_counter()
+            _, end, cs = advance_until(sim, st, sim.params, s0 + chunk)
+            jax.block_until_ready(end.u)
+            steps = int(cs.steps)
+            times[k].append((time.perf_counter() - t0) / steps)
+            info[k] = dict(steps=steps, iterations=int(cs.total_iterations), max_iterations=int(cs.max_iterations),
+                           direct_solves=int(cs.direct_solves), eta=float(cs.mean["eta"]), slots=int(end.y.shape[0]))
+    out = []
+    for k in range(len(sims)):
+        ms = 1e3 * np.array(times[k])
+        out.append(dict(listed_slots=int(st.y.shape[0]), ms_best=float(ms.min()), ms_q25=float(np.quantile(ms, 0.25)),
+                        ms_median=float(np.median(ms)), **info[k]))
+    return out

@@ -12,10 +12,11 @@ docs/numerics.md) unless: --step-tol T runs the error-controlled step at T
 (make_simulation(step_tol=T); results/forward_lfdem_scene_step_tol_T.*);
 --rules runs the step rules without error control and without the consistent
 step's options (the default before 2026-12-18; results/forward_lfdem_scene_rules.*).
---tag TAG appends _TAG to the name (runs of other code, e.g.
+--solver gmres solves the consistent step's non-symmetric system by restarted
+GMRES instead of BiCGStab (results/..._solver_gmres.*). --tag TAG appends _TAG to the name (runs of other code, e.g.
 PYTHONPATH=<worktree of an older commit>, side by side).
 
-Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01 | --rules] [--tag before]
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01 | --rules] [--solver gmres] [--tag before]
 """
 import argparse
 import time
@@ -41,6 +42,9 @@ def main():
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     ap.add_argument("--step-tol", type=float, default=None)
     ap.add_argument("--tag", default=None)
+    ap.add_argument("--solver", default=None, choices=["bicgstab", "gmres"],
+                    help="the solver of the consistent step's non-symmetric system (make_simulation's "
+                         "nonsymmetric_solver; default bicgstab); results/..._solver_S.*")
     ap.add_argument("--rules", action="store_true",
                     help="the step rules without the consistent step (step_tol 'rules', load_coupling and "
                          "lubrication_midpoint off)")
@@ -54,6 +58,8 @@ def main():
         kw = dict(step_tol="rules", load_coupling=False, lubrication_midpoint=False)
     else:
         kw = {} if args.step_tol is None else dict(step_tol=args.step_tol)
+    if args.solver is not None:
+        kw["nonsymmetric_solver"] = args.solver
     sim = make_simulation(scene, **kw)
     st = sim.init(x / scene.box_length)
     # Compile on a tiny chunk (a first call of the same jitted function).
@@ -90,6 +96,7 @@ def main():
         "integrator": args.integrator,
         "step_tol": args.step_tol,
         "rules": args.rules,
+        "nonsymmetric_solver": args.solver or "bicgstab",
         "compile_s": t_compile,
         "wall_s": wall,
         "wall_including_compile_s": wall + t_compile,
@@ -104,6 +111,7 @@ def main():
     }
     table = "| quantity | value |\n|---|---|\n" + "\n".join(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items())
     name = "forward_lfdem_scene" + ("_rules" if args.rules else "" if args.step_tol is None else f"_step_tol_{args.step_tol:g}")
+    name += "" if args.solver is None else f"_solver_{args.solver}"
     write(name + ("" if args.tag is None else f"_{args.tag}"), rows, table)
 
 

@@ -8,7 +8,7 @@ matrix-vector product, the stresslets, the implicit step bound, the whole
 evaluation and a whole step of advance. What is not CG iterations is the
 fixed cost of a step. Writes results/step_cost_breakdown.{json,md}.
 
-Usage: python benchmarks/step_cost_breakdown.py [--n 200] [--strain 1]
+Usage: python benchmarks/step_cost_breakdown.py [--n 200] [--strain 1] [--tag before]
 """
 import argparse
 import math
@@ -42,6 +42,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--strain", type=float, default=1.0)
+    ap.add_argument("--tag", default=None, help="append _TAG to the name (runs of other code side by side)")
     args = ap.parse_args()
     scene = Scene(phi=0.45, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0)
     x, _ = random_packing(scene)
@@ -88,7 +89,7 @@ def main():
              f"{st.y.shape[0]} listed slots; this state's solve: {iters} CG iterations.\n\n"
              "| piece | ms |\n|---|---|\n" + "\n".join(f"| {name} | {ms:.3f} |" for name, ms in rows)
              + f"\n\nEvaluation minus {iters} products: {fixed:.2f} ms of fixed cost per solve.")
-    write("step_cost_breakdown", {"rows": rows, "iterations": iters, "fixed_ms": fixed}, table)
+    write("step_cost_breakdown" + ("" if args.tag is None else f"_{args.tag}"), {"rows": rows, "iterations": iters, "fixed_ms": fixed}, table)
 
 
 if __name__ == "__main__":

@@ -360,5 +360,5 @@ def far_field_model(
         # The scene's near-field operator with the correction blocks in place of the
         # full lubrication (drag, Einstein stresslet and the products are hydrodynamics').
         near_field = _hyd.near_field_model(a, lubrication=True, gap_cutoff=gap_cutoff,
-                                           pair_resistance=correction.pair_resistance)
+                                           pair_scalars=correction.pair_scalars)
     return FarFieldModel(solver, drag, einstein, solve, near_field, correction, coarse)

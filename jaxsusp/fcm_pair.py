@@ -330,6 +330,8 @@ class FCMCorrection:
     spline of the remainder Q, [kind of sphere 1, kind of sphere 2].
     pair_resistance(r, a_i, a_j, eta=1) -> lubrication.PairResistance (jit-able).
     scalars(xi, a_i, a_j) -> dict, the tapered correction scalars, sphere i first.
+    pair_scalars(r, a_i, a_j) -> (d, a_i, a_j, f1, f2): the input of
+      lubrication.solver_blocks (the near-field operator's form).
     """
 
     kinds: tuple
@@ -341,6 +343,7 @@ class FCMCorrection:
     coef: np.ndarray
     pair_resistance: Callable
     scalars: Callable
+    pair_scalars: Callable
 
 
 def fcm_correction(radii_kinds, cutoff=0.5, taper=0.5, xi_floor=1e-4, per_decade=24) -> FCMCorrection:
@@ -395,9 +398,12 @@ def fcm_correction(radii_kinds, cutoff=0.5, taper=0.5, xi_floor=1e-4, per_decade
         a_j = jnp.broadcast_to(jnp.asarray(a_j, xi.dtype), xi.shape)
         return scalars_pair(xi, a_i, a_j)[0]
 
-    def pair_resistance(r, a_i, a_j, eta=1.0):
+    def pair_scalars(r, a_i, a_j):
         d, a_i, a_j, xi = _lub.pair_gap(r, a_i, a_j)
         f1, f2 = scalars_pair(xi, a_i, a_j)
-        return _lub.assemble_blocks(d, a_i, a_j, f1, f2, eta)
+        return d, a_i, a_j, f1, f2
 
-    return FCMCorrection(kinds, cutoff, taper, xi_floor, u0, h, coef, pair_resistance, scalars)
+    def pair_resistance(r, a_i, a_j, eta=1.0):
+        return _lub.assemble_blocks(*pair_scalars(r, a_i, a_j), eta)
+
+    return FCMCorrection(kinds, cutoff, taper, xi_floor, u0, h, coef, pair_resistance, scalars, pair_scalars)

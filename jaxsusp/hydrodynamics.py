@@ -34,21 +34,25 @@ OMEGA_HAT = jnp.array([0.0, 0.0, -0.5])
 
 
 class NearField(NamedTuple):
-    """Pair resistance of the current configuration (P listed pairs).
+    """Pair resistance of the current configuration (P listed pairs), in the
+    solve's form (jaxsusp.lubrication.SolverBlocks, for E = E_hat).
 
     i, j: (P,) particle indices of the pairs.
     fu: (P, 12, 12) lubrication R_FU blocks on (V_i, V_j), zero for masked pairs.
     fe: (P, 12) R_FE : E_hat of the pair, forces/torques on (i, j) per unit rate.
-    su: (P, 2, 3, 3, 12) R_SU of the pair: stresslets on (i, j) from (V_i, V_j).
     se: (P, 2, 3, 3) R_SE : E_hat of the pair per unit rate.
+    d: (P, 3) unit vectors i -> j.
+    su: (P, 2, 6) R_SU of the pair in scaled scalars (lubrication.solver_su_apply
+      gives the stresslets on (i, j) from (V_i, V_j)).
     """
 
     i: jax.Array
     j: jax.Array
     fu: jax.Array
-    fe: jax.Array
-    su: jax.Array
-    se: jax.Array
+    fe: jax.Array | None
+    se: jax.Array | None
+    d: jax.Array | None
+    su: jax.Array | None
 
 
 class SplitOperator(NamedTuple):
@@ -85,7 +89,7 @@ class NearFieldModel:
     lubrication: bool
 
 
-def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, eta: float = 1.0, pair_resistance=None):
+def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, eta: float = 1.0, pair_scalars=None):
     """Factory of the near-field resistance operator (jax-md style closures).
 
     Args:
@@ -94,9 +98,11 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
       gap_cutoff: lubrication cut-off on the surface gap, in units of the pair's
         mean radius (a_i + a_j)/2; forms are tapered smoothly to zero there.
       eta: suspending-fluid viscosity (1 in simulator units).
-      pair_resistance: (r, a_i, a_j) -> lubrication.PairResistance, the pair
-        blocks (default: the full lubrication, lubrication.pair_resistance with
-        this cut-off; the far field passes its FCM correction, fcm_pair).
+      pair_scalars: (r, a_i, a_j) -> (d, a_i, a_j, f1, f2), the pair's unit
+        vector, radii and scalar functions from which its blocks are built
+        (lubrication.solver_blocks; default: the full lubrication,
+        lubrication.pair_scalars with this cut-off; the far field passes its
+        FCM correction's, fcm_pair).
     Returns:
       NearFieldModel with
         assemble(geom) -> NearField | None
@@ -118,26 +124,26 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
     )
     einstein = (20.0 / 3.0) * jnp.pi * eta * radii**3
 
-    if lubrication and pair_resistance is None:
-        from . import lubrication as _lub
+    from . import lubrication as _lub
 
-        def pair_resistance(r, a_i, a_j):
-            return _lub.pair_resistance(r, a_i, a_j, eta=eta, cutoff=gap_cutoff)
+    if lubrication and pair_scalars is None:
+        def pair_scalars(r, a_i, a_j):
+            return _lub.pair_scalars(r, a_i, a_j, cutoff=gap_cutoff)
 
     def assemble(geom):
         if not lubrication:
             return None
-        pr = pair_resistance(geom.r, geom.a_i, geom.a_j)
+        d, a_i, a_j, f1, f2 = pair_scalars(geom.r, geom.a_i, geom.a_j)
+        pb = _lub.solver_blocks(d, a_i, a_j, f1, f2, E_HAT.astype(d.dtype), eta)
         m = geom.mask.astype(geom.r.dtype)
-        fe = jnp.einsum("pkab,ab->pk", pr.fe, E_HAT)
-        se = jnp.einsum("pqcdab,ab->pqcd", pr.se, E_HAT)
         return NearField(
             i=geom.i,
             j=geom.j,
-            fu=pr.fu * m[:, None, None],
-            fe=fe * m[:, None],
-            su=pr.su * m[:, None, None, None, None],
-            se=se * m[:, None, None, None],
+            fu=pb.fu * m[:, None, None],
+            fe=pb.fe * m[:, None],
+            se=pb.se * m[:, None, None, None],
+            d=pb.d,
+            su=pb.su * m[:, None, None],
         )
 
     def _gather(nf, V):
@@ -189,7 +195,7 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         s = gammadot * einstein[:, None, None] * E_HAT
         if nf is None:
             return s
-        sp = -jnp.einsum("pqcdl,pl->pqcd", nf.su, _gather(nf, V)) + gammadot * nf.se
+        sp = -_lub.solver_su_apply(nf.d, nf.su, _gather(nf, V)) + gammadot * nf.se
         return s.at[nf.i].add(sp[:, 0]).at[nf.j].add(sp[:, 1])
 
     return NearFieldModel(assemble, apply, diagonal_blocks, split, apply_split, dense, shear_forcing, stresslets,

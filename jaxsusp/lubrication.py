@@ -141,6 +141,10 @@ __all__ = [
     "pair_apply",
     "pair_shear_forcing",
     "pair_stresslet",
+    "pair_scalars",
+    "SolverBlocks",
+    "solver_blocks",
+    "solver_su_apply",
     "taper_weight",
 ]
 
@@ -647,17 +651,8 @@ def _m_tensor(x, y, d, z=None):
     return out + z[..., None, None, None, None] * (ident - d0 - d1)
 
 
-def assemble_blocks(d, a_i, a_j, f1, f2, eta=1.0) -> PairResistance:
-    """Pair blocks (PairResistance conventions, module docstring) from scalar functions.
-
-    Args:
-      d: (..., 3) unit vector i -> j; a_i, a_j: (...) radii; eta: viscosity.
-      f1: dict of the scalar functions (XA11, ..., XM12, YM12 and optionally
-        ZM11, ZM12) with sphere i first (lam = a_j/a_i), Jeffrey & Onishi's
-        normalisation; f2: the same with sphere j first (lam = a_i/a_j).
-    A21 = A12^T, C21 = C12^T, fe from su by reciprocity, se = M11 + M12 per
-    sphere (the pair sees one ambient strain).
-    """
+def _fu_block(d, a_i, a_j, f1, f2, eta):
+    """R_FU (..., 12, 12) from the scalar functions (assemble_blocks' conventions)."""
     dtype = d.dtype
     eye = jnp.eye(3, dtype=dtype)
     dd = d[..., :, None] * d[..., None, :]
@@ -691,7 +686,22 @@ def assemble_blocks(d, a_i, a_j, f1, f2, eta=1.0) -> PairResistance:
     row_ti = jnp.concatenate([b11, c11, b12, c12], axis=-1)
     row_fj = jnp.concatenate([tr(a12), tr(b12), a22, tr(b22)], axis=-1)
     row_tj = jnp.concatenate([b21, tr(c12), b22, c22], axis=-1)
-    fu = jnp.concatenate([row_fi, row_ti, row_fj, row_tj], axis=-2)
+    return jnp.concatenate([row_fi, row_ti, row_fj, row_tj], axis=-2)
+
+
+def assemble_blocks(d, a_i, a_j, f1, f2, eta=1.0) -> PairResistance:
+    """Pair blocks (PairResistance conventions, module docstring) from scalar functions.
+
+    Args:
+      d: (..., 3) unit vector i -> j; a_i, a_j: (...) radii; eta: viscosity.
+      f1: dict of the scalar functions (XA11, ..., XM12, YM12 and optionally
+        ZM11, ZM12) with sphere i first (lam = a_j/a_i), Jeffrey & Onishi's
+        normalisation; f2: the same with sphere j first (lam = a_i/a_j).
+    A21 = A12^T, C21 = C12^T, fe from su by reciprocity, se = M11 + M12 per
+    sphere (the pair sees one ambient strain).
+    """
+    fu = _fu_block(d, a_i, a_j, f1, f2, eta)
+    pi_eta = jnp.pi * eta
 
     s4 = 4 * pi_eta
     s8 = 8 * pi_eta
@@ -792,18 +802,8 @@ def _g_dot_e(x, y, d, e):
     return x[..., None] * (ded - tr / 3.0) * d + 2.0 * y[..., None] * (ed - ded * d)
 
 
-def pair_shear_forcing(r, a_i, a_j, e, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4):
-    """Matrix-free ``fe : E``: lubrication forces/torques on i, j from the rate of strain.
-
-    Args:
-      r, a_i, a_j, eta, cutoff, taper, xi_floor: as :func:`pair_resistance`.
-      e: (..., 3, 3) or (3, 3) symmetric, traceless ambient rate of strain.
-    Returns:
-      (F_i, T_i, F_j, T_j), each (..., 3), at zero disturbance velocity.
-    """
-    cutoff, taper, xi_floor = _check_options(cutoff, taper, xi_floor)
-    d, a_i, a_j, f1, f2 = _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor)
-    e = jnp.broadcast_to(jnp.asarray(e, d.dtype), d.shape[:-1] + (3, 3))
+def _shear_forcing(d, a_i, a_j, f1, f2, e, eta):
+    """fe : E as (F_i, T_i, F_j, T_j), each (..., 3), from the scalar functions."""
     pi_eta = jnp.pi * eta
     sg_i, sg_j = 4 * pi_eta * a_i**2, 4 * pi_eta * a_j**2
     sh_i, sh_j = 8 * pi_eta * a_i**3, 8 * pi_eta * a_j**3
@@ -819,6 +819,80 @@ def pair_shear_forcing(r, a_i, a_j, e, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=
     return f_i, t_i, f_j, t_j
 
 
+def _strain_stresslets(d, a_i, a_j, f1, f2, e, eta):
+    """se : E, (..., 2, 3, 3): the stresslets on (i, j) of the ambient strain alone
+    (with the Z^M term where the scalar set has one)."""
+    eye = jnp.eye(3, dtype=d.dtype)
+    dd = d[..., :, None] * d[..., None, :]
+    dev = dd - eye / 3.0
+    ed = jnp.einsum("...ij,...j->...i", e, d)
+    ded = _dot(d, ed)[..., None]
+    tr = jnp.trace(e, axis1=-2, axis2=-1)[..., None, None]
+    outer = d[..., :, None] * ed[..., None, :]
+    d0 = 1.5 * dev * (ded - tr / 3.0)                              # d0 : E
+    d1 = outer + jnp.swapaxes(outer, -1, -2) - 2.0 * dd * ded     # d1 : E
+    d2 = 0.5 * (e + jnp.swapaxes(e, -1, -2)) - eye * tr / 3.0 - d0 - d1
+    s20 = (20.0 / 3.0) * jnp.pi * eta
+
+    def m_dot_e(f, a):
+        out = f["XM11"] + f["XM12"], f["YM11"] + f["YM12"]
+        s = out[0][..., None, None] * d0 + out[1][..., None, None] * d1
+        if "ZM11" in f:
+            s = s + (f["ZM11"] + f["ZM12"])[..., None, None] * d2
+        return (s20 * a**3)[..., None, None] * s
+
+    return jnp.stack([m_dot_e(f1, a_i), m_dot_e(f2, a_j)], axis=-3)
+
+
+def _su_scalars(a_i, a_j, f1, f2, eta):
+    """R_SU in six scaled scalars per sphere, (..., 2, 6): for the stresslet on i
+    (row 0) and on j (row 1), (x on v_i, x on v_j, y on v_i, y on v_j, h on w_i,
+    h on w_j) of :func:`_su_apply`; the sign of sphere j's G (odd in d) is folded in."""
+    pi_eta = jnp.pi * eta
+    sg_i, sg_j = 4 * pi_eta * a_i**2, 4 * pi_eta * a_j**2
+    sh_i, sh_j = 8 * pi_eta * a_i**3, 8 * pi_eta * a_j**3
+    row_i = [sg_i * f1["XG11"], sg_i * f1["XG12"], sg_i * f1["YG11"], sg_i * f1["YG12"],
+             sh_i * f1["YH11"], sh_i * f1["YH12"]]
+    row_j = [-sg_j * f2["XG12"], -sg_j * f2["XG11"], -sg_j * f2["YG12"], -sg_j * f2["YG11"],
+             sh_j * f2["YH12"], sh_j * f2["YH11"]]
+    return jnp.stack([jnp.stack(row_i, axis=-1), jnp.stack(row_j, axis=-1)], axis=-2)
+
+
+def _su_apply(d, su, v_i, w_i, v_j, w_j):
+    """su @ V, (..., 2, 3, 3), from the scalars of :func:`_su_scalars`: per sphere,
+    with vx = x_i v_i + x_j v_j, vy = y_i v_i + y_j v_j, wh = h_i w_i + h_j w_j and
+    u = vy + wh x d, S = (d d - I/3)(d . vx) + d u + u d - 2 d d (d . vy)."""
+    eye = jnp.eye(3, dtype=d.dtype)
+    dd = d[..., :, None] * d[..., None, :]
+    dev = dd - eye / 3.0
+    out = []
+    # One sphere at a time: broadcasting d's products over a sphere axis cost 4x.
+    for q in range(2):
+        c = su[..., q, :]
+        vx = c[..., 0:1] * v_i + c[..., 1:2] * v_j
+        vy = c[..., 2:3] * v_i + c[..., 3:4] * v_j
+        wh = c[..., 4:5] * w_i + c[..., 5:6] * w_j
+        u = vy + jnp.cross(wh, d)
+        o = d[..., :, None] * u[..., None, :]
+        out.append(dev * _dot(d, vx)[..., None] + o + jnp.swapaxes(o, -1, -2) - 2.0 * dd * _dot(d, vy)[..., None])
+    return jnp.stack(out, axis=-3)
+
+
+def pair_shear_forcing(r, a_i, a_j, e, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4):
+    """Matrix-free ``fe : E``: lubrication forces/torques on i, j from the rate of strain.
+
+    Args:
+      r, a_i, a_j, eta, cutoff, taper, xi_floor: as :func:`pair_resistance`.
+      e: (..., 3, 3) or (3, 3) symmetric, traceless ambient rate of strain.
+    Returns:
+      (F_i, T_i, F_j, T_j), each (..., 3), at zero disturbance velocity.
+    """
+    cutoff, taper, xi_floor = _check_options(cutoff, taper, xi_floor)
+    d, a_i, a_j, f1, f2 = _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor)
+    e = jnp.broadcast_to(jnp.asarray(e, d.dtype), d.shape[:-1] + (3, 3))
+    return _shear_forcing(d, a_i, a_j, f1, f2, e, eta)
+
+
 def pair_stresslet(r, a_i, a_j, v_i, w_i, v_j, w_j, e, eta=1.0, cutoff=0.5, taper=0.5, xi_floor=1e-4):
     """Matrix-free lubrication stresslets ``-su @ V + se : E`` on i and j.
 
@@ -832,41 +906,64 @@ def pair_stresslet(r, a_i, a_j, v_i, w_i, v_j, w_j, e, eta=1.0, cutoff=0.5, tape
     cutoff, taper, xi_floor = _check_options(cutoff, taper, xi_floor)
     d, a_i, a_j, f1, f2 = _pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor)
     e = jnp.broadcast_to(jnp.asarray(e, d.dtype), d.shape[:-1] + (3, 3))
-    eye = jnp.eye(3, dtype=d.dtype)
-    dd = d[..., :, None] * d[..., None, :]
-    dev = dd - eye / 3.0
-    pi_eta = jnp.pi * eta
+    s = _strain_stresslets(d, a_i, a_j, f1, f2, e, eta) \
+        - _su_apply(d, _su_scalars(a_i, a_j, f1, f2, eta), v_i, w_i, v_j, w_j)
+    return s[..., 0, :, :], s[..., 1, :, :]
 
-    def g_dot_v(x, y, dvec, v):                       # (G . v)_jk
-        dv = _dot(dvec, v)[..., None]
-        outer = dvec[..., :, None] * v[..., None, :]
-        return x[..., None, None] * dev * dv + y[..., None, None] * (outer + jnp.swapaxes(outer, -1, -2)
-                                                                     - 2.0 * dd * dv)
 
-    def h_dot_w(y, w):                                # (H . w)_jk = y ((w x d)_j d_k + (w x d)_k d_j)
-        wd = jnp.cross(w, d)
-        outer = wd[..., :, None] * d[..., None, :]
-        return y[..., None, None] * (outer + jnp.swapaxes(outer, -1, -2))
+# ---------------------------------------------------------------------------
+# The velocity solve's form of the blocks
+# ---------------------------------------------------------------------------
 
-    def m_dot_e(x, y):                                # (x d0 + y d1) : E
-        ed = jnp.einsum("...ij,...j->...i", e, d)
-        ded = _dot(d, ed)[..., None]
-        tr = jnp.trace(e, axis1=-2, axis2=-1)[..., None, None]
-        outer = d[..., :, None] * ed[..., None, :]
-        d0 = 1.5 * dev * (ded - tr / 3.0)
-        d1 = outer + jnp.swapaxes(outer, -1, -2) - 2.0 * dd * ded
-        return x[..., None, None] * d0 + y[..., None, None] * d1
+class SolverBlocks(NamedTuple):
+    """A pair's resistance as the velocity solve uses it, for one ambient rate of
+    strain E (leading batch axes ...; PairResistance's conventions).
 
-    def sc(x):
-        return x[..., None, None]
+    fu: (..., 12, 12) R_FU, as PairResistance.fu.
+    fe: (..., 12) R_FE : E, the forces/torques on (i, j) at zero disturbance velocity.
+    se: (..., 2, 3, 3) R_SE : E, the stresslets on (i, j) of the strain alone.
+    d: (..., 3) unit vector i -> j.
+    su: (..., 2, 6) R_SU in six scaled scalars per sphere; :func:`solver_su_apply`
+      gives su @ V from them.
 
-    sg_i, sg_j = 4 * pi_eta * a_i**2, 4 * pi_eta * a_j**2
-    sh_i, sh_j = 8 * pi_eta * a_i**3, 8 * pi_eta * a_j**3
-    sm_i, sm_j = (20.0 / 3.0) * pi_eta * a_i**3, (20.0 / 3.0) * pi_eta * a_j**3
-    s_i = (-sc(sg_i) * (g_dot_v(f1["XG11"], f1["YG11"], d, v_i) + g_dot_v(f1["XG12"], f1["YG12"], d, v_j))
-           - sc(sh_i) * (h_dot_w(f1["YH11"], w_i) + h_dot_w(f1["YH12"], w_j))
-           + sc(sm_i) * m_dot_e(f1["XM11"] + f1["XM12"], f1["YM11"] + f1["YM12"]))
-    s_j = (-sc(sg_j) * (g_dot_v(f2["XG12"], f2["YG12"], -d, v_i) + g_dot_v(f2["XG11"], f2["YG11"], -d, v_j))
-           - sc(sh_j) * (h_dot_w(f2["YH12"], w_i) + h_dot_w(f2["YH11"], w_j))
-           + sc(sm_j) * m_dot_e(f2["XM11"] + f2["XM12"], f2["YM11"] + f2["YM12"]))
-    return s_i, s_j
+    The full R_FE, R_SU and R_SE tensors (108, 216 and 162 numbers per pair) are
+    never formed: building them was 0.8 of the lubrication blocks' cost
+    (1.97 -> 0.37 ms at 1240 pairs, benchmarks/step_cost_breakdown.py), while
+    the solve needs them only contracted with the one E and the one V.
+    Linear in the scalar functions, so a mask multiplies every field but ``d``.
+    """
+
+    fu: jax.Array
+    fe: jax.Array
+    se: jax.Array
+    d: jax.Array
+    su: jax.Array
+
+
+def solver_blocks(d, a_i, a_j, f1, f2, e, eta=1.0) -> SolverBlocks:
+    """SolverBlocks from the scalar functions (arguments as :func:`assemble_blocks`;
+    e: (3, 3) or (..., 3, 3) symmetric, traceless rate of strain). Equal to
+    assemble_blocks' fu, fe : E, se : E and su @ V to round-off (tested)."""
+    e = jnp.broadcast_to(jnp.asarray(e, d.dtype), d.shape[:-1] + (3, 3))
+    return SolverBlocks(
+        fu=_fu_block(d, a_i, a_j, f1, f2, eta),
+        fe=jnp.concatenate(_shear_forcing(d, a_i, a_j, f1, f2, e, eta), axis=-1),
+        se=_strain_stresslets(d, a_i, a_j, f1, f2, e, eta),
+        d=d,
+        su=_su_scalars(a_i, a_j, f1, f2, eta),
+    )
+
+
+def solver_su_apply(d, su, v_pair):
+    """su @ V of SolverBlocks (d, su), v_pair (..., 12) = (U_i, Omega_i, U_j, Omega_j)
+    minus the ambient flow -> (..., 2, 3, 3) (the stresslets on i, j are its negatives)."""
+    return _su_apply(d, su, v_pair[..., 0:3], v_pair[..., 3:6], v_pair[..., 6:9], v_pair[..., 9:12])
+
+
+def pair_scalars(r, a_i, a_j, cutoff=0.5, taper=0.5, xi_floor=1e-4):
+    """(d, a_i, a_j, f1, f2) of the lubrication blocks: unit vector i -> j, the
+    radii broadcast, and the tapered singular scalars with sphere i first (f1)
+    and sphere j first (f2); the input of :func:`assemble_blocks` and
+    :func:`solver_blocks`. Arguments as :func:`pair_resistance`."""
+    cutoff, taper, xi_floor = _check_options(cutoff, taper, xi_floor)
+    return tuple(_pair_scalars(r, a_i, a_j, cutoff, taper, xi_floor))

@@ -95,12 +95,13 @@ def make_simulation(
     compression_fraction: float | None = 0.1,
     compression_force_fraction: float = 0.2,
     direct_fallback: bool = True,
-    range_fraction: float = 0.4,
+    range_fraction: float = 0.3,
     accept_fraction: float = 0.75,
     max_rejections: int = 6,
     max_steps: int = 2_000_000,
     preconditioner: str = "block_jacobi",
     cluster_rounds: int = 2,
+    coarse_cells: int = 3,
     step_tol: float | str | None = None,
     load_coupling: bool | None = None,
     lubrication_midpoint: bool | None = None,
@@ -117,7 +118,7 @@ def make_simulation(
         docs/numerics.md "The velocity solve"), so the default stays 1e-6.
         Derivatives through short runs (inverse) use 1e-9.
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
-        cluster_rounds, load_coupling, lubrication_midpoint,
+        cluster_rounds, coarse_cells, load_coupling, lubrication_midpoint,
         nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
         ``load_coupling`` and ``lubrication_midpoint`` None take the scene's
         Scene.consistent_step; a value given here overrides it.
@@ -140,7 +141,7 @@ def make_simulation(
     lubrication_midpoint = structure.consistent_step if lubrication_midpoint is None else bool(lubrication_midpoint)
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds,
                                load_coupling=load_coupling, lubrication_midpoint=lubrication_midpoint,
-                               nonsymmetric_solver=nonsymmetric_solver)
+                               nonsymmetric_solver=nonsymmetric_solver, coarse_cells=coarse_cells)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     # The key holds the tolerance and the options in use (given here or by the scene;

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from . import clusters as _clusters
+from . import two_level as _two_level
 from . import contact as _law
 from . import contact_forces as _cf
 from . import hydrodynamics as _hyd
@@ -53,13 +54,18 @@ class SolveSettings:
       jammed contact network), solve the same system by dense Cholesky
       (N <= 500, near field only; counted in ChunkStats.direct_solves).
     range_fraction: capacity of the pairs within range (lubrication cut-off or
-      asperity range) as a fraction of the neighbour list's pair slots (about
-      0.2 are in range at phi = 0.45); more is reported as overflow and the
-      caller reallocates (jaxsusp.neighbours.advance_until).
+      asperity range) as a fraction of the neighbour list's pair slots (0.20
+      are in range at phi = 0.40, 0.21 at 0.45, at most 0.245 at 0.50 and
+      0.53 over the campaigns' snapshots); more is reported as overflow and the
+      caller reallocates (jaxsusp.neighbours.advance_until). Every pair
+      product runs over all K slots: 0.3 rather than 0.4 took 0.80x the time
+      per step (docs/numerics.md "Pairs in range").
     preconditioner: of the near-field CG, "block_jacobi" (each particle's
-      6 x 6 block) or "cluster" (exact blocks of clusters of up to
-      2**cluster_rounds strongly coupled particles, jaxsusp.clusters). The far
-      field's inner near-field solve always uses block Jacobi.
+      6 x 6 block), "cluster" (exact blocks of clusters of up to
+      2**cluster_rounds strongly coupled particles, jaxsusp.clusters) or
+      "two_level" (block Jacobi plus the rigid motions of coarse_cells^3
+      cells of the box, jaxsusp.two_level). The far field's inner
+      near-field solve always uses block Jacobi.
     member_axis: None, or the vmap axis name of batched members
       (jaxsusp.members sets it; jaxsusp.solve.with_direct_fallback uses it).
     load_coupling: the implicit step's tangential contact forces follow the
@@ -83,18 +89,21 @@ class SolveSettings:
     cg_tol: float = 1e-6
     cg_maxiter: int = 400
     direct_fallback: bool = True
-    range_fraction: float = 0.4
+    range_fraction: float = 0.3
     preconditioner: str = "block_jacobi"
     cluster_rounds: int = 2
     member_axis: str | None = None
+    coarse_cells: int = 3
     load_coupling: bool = False
     lubrication_midpoint: bool = False
     nonsymmetric_solver: str = "bicgstab"
 
     def __post_init__(self):
-        if self.preconditioner not in ("block_jacobi", "cluster"):
+        if self.preconditioner not in ("block_jacobi", "cluster", "two_level"):
             raise ValueError(f"SolveSettings: preconditioner = {self.preconditioner!r} is not one of "
-                             "'block_jacobi', 'cluster'")
+                             "'block_jacobi', 'cluster', 'two_level'")
+        if not (isinstance(self.coarse_cells, int) and 1 <= self.coarse_cells <= 8):
+            raise ValueError(f"SolveSettings: coarse_cells = {self.coarse_cells!r} must be an integer in 1..8")
         if self.nonsymmetric_solver not in ("bicgstab", "gmres"):
             raise ValueError(f"SolveSettings: nonsymmetric_solver = {self.nonsymmetric_solver!r} is not one of "
                              "'bicgstab', 'gmres'")
@@ -313,7 +322,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             k = _cf.contact_stiffness(geom, cf, p, friction=has_friction, load_coupling=coupled)
             # Springs and lubrication in one set of pair blocks: one product per CG iteration.
             springs = dt * _cf.stiffness_pair_blocks(geom, k, friction=has_friction)
-            op = _hyd.NearField(geom.i, geom.j, springs, None, None, None) if nf is None else nf._replace(fu=nf.fu + springs)
+            op = (_hyd.NearField(geom.i, geom.j, springs, None, None, None, None) if nf is None
+                  else nf._replace(fu=nf.fu + springs))
             # The affine shear compresses and shears the springs too (per unit rate).
             affine = dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, jnp.zeros((n, 6)), 1.0), n)
         else:
@@ -321,11 +331,14 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             op = nf
             affine = jnp.zeros((n, 6))
         diag = hydro.diagonal_blocks(op)
+        split_op = hydro.split(op, diag)
         if settings.preconditioner == "cluster" and ff is None and op is not None:
             precond = _clusters.cluster_block_jacobi(diag, op.i, op.j, op.fu, rounds=settings.cluster_rounds)
+        elif settings.preconditioner == "two_level" and ff is None and op is not None:
+            space = _two_level.rigid_cells(state.u, _nb.box_matrix(L, state.offset), settings.coarse_cells)
+            precond = _two_level.two_level_preconditioner(split_op, _solve.block_jacobi(diag), space)
         else:
             precond = _solve.block_jacobi(diag)
-        split_op = hydro.split(op, diag)
         f_shear = hydro.shear_forcing(nf)
 
         def effective(cf_, v, g):

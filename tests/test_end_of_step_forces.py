@@ -65,8 +65,10 @@ def test_projection_has_finite_derivatives_at_its_kinks():
 
 def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
     """Brizmer law, phi = 0.5, Gamma = 0.01 (elastic contacts, high mu), a step 20x the
-    automatic one: the linearised forces would open and slide contacts past the law
-    (counted below); what the evaluation returns and averages obeys it."""
+    automatic one at a state where the linearised forces would open or slide contacts
+    past the law (the first such state from 0.2 strain on, in 0.02-strain strides:
+    whether one state has such a contact depends on the trajectory, i.e. on
+    round-off); what the evaluation returns and averages obeys it."""
     scene = Scene(phi=0.5, n_particles=40, mu=("brizmer",), reduced_shear_rate=0.01, seed=3)
     # The state of the rules' step (the scene's default step is the consistent one).
     sim = make_simulation(scene, step_tol="rules", load_coupling=False, lubrication_midpoint=False)
@@ -80,9 +82,31 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
         radii=radii, box_length=sim.box_length, contact=True, friction=True, lubrication=True, gap_cutoff=gc,
         hr=float(scene.hr), stress_control=False, hydro=hydro, ff=None, settings=_vel.SolveSettings())
     control = _sc.make_step_control(_sc.StepSettings(), fixed_dt=None, contact=True, friction=True, lubrication=True)
-    geom_all = jax.jit(geometry)(st)  # jitted: op by op, the solve took half a minute
-    dt = 20.0 * float(jax.jit(control.implicit_step)(st, p, geom_all))
-    ev = jax.jit(evaluate)(st, p, dt, geom_all)
+    geometry_jit = jax.jit(geometry)  # jitted: op by op, the solve took half a minute
+    step_jit = jax.jit(control.implicit_step)
+    evaluate_jit = jax.jit(evaluate)
+
+    def linearised(st, geom_all, dt):
+        """The evaluation at step dt and which contacts its linearised forces break."""
+        ev = evaluate_jit(st, p, dt, geom_all)
+        cf0 = _cf.contact_forces(ev.geom, st.y[jnp.minimum(ev.slots, st.y.shape[0] - 1)], p)
+        k = _cf.contact_stiffness(ev.geom, cf0, p)
+        w = _cf.normal_velocity(ev.geom, ev.v, ev.gammadot)
+        fn_lin = cf0.fn + dt * k.kn * w
+        ft_lin = cf0.ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(ev.geom, ev.v, ev.gammadot), w)
+        lim_lin = p.friction_law.threshold(jnp.maximum(fn_lin, 0.0), p.lc)
+        broken = np.asarray(cf0.closed & ((fn_lin < 0) | (jnp.linalg.norm(ft_lin, axis=1) > lim_lin * (1 + 1e-9))))
+        return ev, cf0, broken
+
+    for _ in range(12):
+        geom_all = geometry_jit(st)
+        dt = 20.0 * float(step_jit(st, p, geom_all))
+        ev, cf0, broken = linearised(st, geom_all, dt)
+        if broken.sum() > 0:
+            break
+        _, st, _ = advance_until(sim, st, p, float(st.strain) + 0.02)
+    # Without the projection (the linearised forces) the law is broken on this state.
+    assert broken.sum() > 0
     cf = ev.contacts
     assert int(jnp.sum(cf.closed)) >= 20
     fn, size = np.asarray(cf.fn), np.linalg.norm(np.asarray(cf.ft), axis=1)
@@ -94,15 +118,6 @@ def test_end_of_step_forces_obey_the_law_on_a_contact_rich_state():
     on_cone = closed & (size > 0) & np.isclose(size, limit, rtol=1e-12)
     opened = closed & (fn == 0)
     assert on_cone.sum() + opened.sum() > 0
-    # Without the projection (the linearised forces) the law is broken on this state.
-    cf0 = _cf.contact_forces(ev.geom, st.y[jnp.minimum(ev.slots, st.y.shape[0] - 1)], p)
-    k = _cf.contact_stiffness(ev.geom, cf0, p)
-    fn_lin = cf0.fn + dt * k.kn * _cf.normal_velocity(ev.geom, ev.v, ev.gammadot)
-    ft_lin = cf0.ft + dt * _cf.tangential_force_rate(k, _cf.contact_velocity(ev.geom, ev.v, ev.gammadot),
-                                                   _cf.normal_velocity(ev.geom, ev.v, ev.gammadot))
-    lim_lin = p.friction_law.threshold(jnp.maximum(fn_lin, 0.0), p.lc)
-    broken = np.asarray(cf0.closed & ((fn_lin < 0) | (jnp.linalg.norm(ft_lin, axis=1) > lim_lin * (1 + 1e-9))))
-    assert broken.sum() > 0
     # <mu> of the step is the trapezoid rule: the contacts at its start and those at
     # its end configuration (the law's loads there; pairs that close within the step
     # count, those that open do not), pooled. Here the two ends differ.

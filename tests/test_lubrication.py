@@ -409,6 +409,33 @@ def test_matrix_free_equals_blocks():
     np.testing.assert_allclose(vm.se, pr.se, rtol=1e-11, atol=1e-12 * np.abs(pr.se).max())
 
 
+def _check_solver_blocks(pr, sb, v, e):
+    tol = lambda x: dict(rtol=1e-12, atol=1e-12 * np.abs(x).max())  # noqa: E731
+    np.testing.assert_allclose(sb.fu, pr.fu, **tol(pr.fu))
+    want = np.einsum("pkab,pab->pk", pr.fe, e)
+    np.testing.assert_allclose(sb.fe, want, **tol(want))
+    want = np.einsum("pqabcd,pcd->pqab", pr.se, e)
+    np.testing.assert_allclose(sb.se, want, **tol(want))
+    want = np.einsum("pqabl,pl->pqab", pr.su, v)
+    got = lub.solver_su_apply(sb.d, sb.su, v)
+    np.testing.assert_allclose(got, want, **tol(want))
+
+
+def test_solver_blocks_equal_the_full_tensors_contracted():
+    """The solve's form (fe : E, se : E and su @ V without the full tensors) is
+    the blocks' contraction, for the lubrication and for a scalar set with Z^M
+    (the FCM correction's), at gaps 1e-4 .. 0.6 and both size ratios."""
+    r, _, a_i, a_j, _, v, e = _random_batch(5)
+    pr = _pair_resistance(r, a_i, a_j)
+    d, ai, aj, f1, f2 = lub.pair_scalars(r, a_i, a_j)
+    _check_solver_blocks(pr, jax.jit(lub.solver_blocks)(d, ai, aj, f1, f2, e), v, e)
+    from jaxsusp import fcm_pair
+    corr = fcm_pair.fcm_correction((1.0, 1.4), cutoff=0.5)
+    d, ai, aj, f1, f2 = corr.pair_scalars(r, a_i, a_j)
+    assert np.abs(np.asarray(f1["ZM11"] + f1["ZM12"])).max() > 1e-3    # the Z^M term is exercised
+    _check_solver_blocks(corr.pair_resistance(r, a_i, a_j), lub.solver_blocks(d, ai, aj, f1, f2, e, eta=1.0), v, e)
+
+
 def test_reciprocal_theorem_fe_su():
     """su = fe^T: V . (R_FE : E) = E : (R_SU V), also across the matrix-free paths."""
     r, _, a_i, a_j, _, v, e = _random_batch(2)

@@ -1,0 +1,140 @@
+"""Two-level preconditioner (jaxsusp.two_level): the cells' rigid motions, the
+Galerkin coarse operator, symmetry, fewer iterations to the same solution,
+forward-mode derivatives, and the simulation's solves unchanged."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from jaxsusp import solve as _solve
+from jaxsusp import two_level as _tl
+from jaxsusp.hydrodynamics import SplitOperator
+from jaxsusp.neighbours import box_matrix
+
+N = 60
+L = 7.0
+
+
+def _network(seed=0, stiff=400.0, offset=0.3):
+    """Drag plus a percolating network of stiff pairs that resist only the pair's
+    relative translation (as squeeze lubrication does): collective translations of
+    connected groups are soft, the low modes block Jacobi leaves."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(0.0, 1.0, (N, 3))
+    box = np.asarray(box_matrix(L, offset))
+    x = u @ box.T
+    drag = np.concatenate([np.full((N, 3), 6 * np.pi), np.full((N, 3), 8 * np.pi)], 1)
+    pairs = []
+    for a in range(N):
+        for b in range(a + 1, N):
+            du = u[b] - u[a]
+            du -= np.round(du)
+            r = box @ du
+            if np.linalg.norm(r) < 2.6:
+                pairs.append((a, b, r / np.linalg.norm(r)))
+    pairs.append((N, N, np.zeros(3)))                     # padding slot (i = j = N, zero block)
+    i = np.array([p[0] for p in pairs], np.int32)
+    j = np.array([p[1] for p in pairs], np.int32)
+    fu = np.zeros((len(pairs), 12, 12))
+    for k, (a, b, n) in enumerate(pairs):
+        if a == b:
+            continue
+        kk = stiff * (np.outer(n, n) + 0.05 * np.eye(3))
+        blk = np.zeros((12, 12))
+        blk[0:3, 0:3] = blk[6:9, 6:9] = kk
+        blk[0:3, 6:9] = blk[6:9, 0:3] = -kk
+        fu[k] = blk
+    a_dense = np.diag(drag.reshape(-1))
+    for k in range(len(i)):
+        if i[k] == j[k]:
+            continue
+        rows = np.r_[6 * i[k]:6 * i[k] + 6, 6 * j[k]:6 * j[k] + 6]
+        a_dense[np.ix_(rows, rows)] += fu[k]
+    diag = np.stack([a_dense[6 * q:6 * q + 6, 6 * q:6 * q + 6] for q in range(N)])
+    op = SplitOperator(jnp.asarray(diag), jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu[:, :6, 6:]),
+                       jnp.asarray(fu[:, 6:, :6]))
+    return u, box, x, op, a_dense
+
+
+def _apply(op, v):
+    out = jnp.einsum("nab,nb->na", op.diag, v)
+    return (out.at[op.i].add(jnp.einsum("pab,pb->pa", op.upper, v[op.j]))
+            .at[op.j].add(jnp.einsum("pab,pb->pa", op.lower, v[op.i])))
+
+
+def test_cell_rigid_motion():
+    """W_i (U, Omega) = (U + Omega x (x_i - x_c), Omega), x_c the centre of i's cell."""
+    u, box, x, _, _ = _network()
+    sp = _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 2)
+    assert sp.n_cells == 8
+    cell = np.asarray(sp.cell)
+    ijk = np.stack([cell // 4, (cell // 2) % 2, cell % 2], 1)
+    np.testing.assert_array_equal(ijk, np.floor(u * 2).astype(int))
+    rng = np.random.default_rng(3)
+    uu, om = rng.normal(size=3), rng.normal(size=3)
+    v = np.einsum("nab,b->na", np.asarray(_tl.rigid_maps(sp)), np.r_[uu, om])
+    centre = ((ijk + 0.5) / 2) @ box.T
+    np.testing.assert_allclose(v[:, :3], uu + np.cross(om, x - centre), atol=1e-12)
+    np.testing.assert_allclose(v[:, 3:], np.broadcast_to(om, (N, 3)), atol=1e-14)
+    with pytest.raises(ValueError, match="cells_per_side"):
+        _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 0)
+
+
+@pytest.mark.parametrize("cells", [1, 2, 3])
+def test_coarse_operator_is_the_galerkin_product(cells):
+    u, box, _, op, a = _network(1)
+    sp = _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), cells)
+    w = np.zeros((6 * N, 6 * sp.n_cells))
+    maps = np.asarray(_tl.rigid_maps(sp))
+    for q, c in enumerate(np.asarray(sp.cell)):
+        w[6 * q:6 * q + 6, 6 * c:6 * c + 6] = maps[q]
+    want = w.T @ a @ w
+    got = np.asarray(_tl.coarse_operator(op, sp))
+    occupied = np.repeat(np.bincount(np.asarray(sp.cell), minlength=sp.n_cells) > 0, 6)
+    np.testing.assert_allclose(got[np.ix_(occupied, occupied)], want[np.ix_(occupied, occupied)],
+                               rtol=1e-12, atol=1e-10 * np.abs(want).max())
+    # Empty cells (3^3 cells for 60 particles leave some): identity, decoupled.
+    np.testing.assert_array_equal(got[np.ix_(~occupied, ~occupied)], np.eye(int((~occupied).sum())))
+    np.testing.assert_array_equal(got[np.ix_(~occupied, occupied)], 0.0)
+
+
+def test_preconditioner_is_symmetric_and_cuts_iterations_to_the_same_solution():
+    u, box, _, op, a = _network(2)
+    bj = _solve.block_jacobi(op.diag)
+    m = _tl.two_level_preconditioner(op, bj, _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 3))
+    rng = np.random.default_rng(4)
+    p, q = jnp.asarray(rng.normal(size=(N, 6))), jnp.asarray(rng.normal(size=(N, 6)))
+    np.testing.assert_allclose(float(jnp.sum(p * m(q))), float(jnp.sum(q * m(p))), rtol=1e-12)
+    assert float(jnp.sum(p * m(p))) > 0.0
+    b = jnp.asarray(rng.normal(size=(N, 6)))
+    want = np.linalg.solve(a, np.asarray(b).reshape(-1)).reshape(N, 6)
+    apply = lambda v: _apply(op, v)  # noqa: E731
+    x_bj, info_bj = _solve.pcg(apply, b, bj, tol=1e-10, maxiter=2000)
+    x_tl, info_tl = _solve.pcg(apply, b, m, tol=1e-10, maxiter=2000)
+    assert bool(info_bj.converged) and bool(info_tl.converged)
+    for x in (x_bj, x_tl):
+        np.testing.assert_allclose(x, want, rtol=0, atol=1e-8 * np.abs(want).max())
+    # The network's collective translations are what the cells' rigid motions remove.
+    assert int(info_tl.iterations) < 0.6 * int(info_bj.iterations), (int(info_tl.iterations), int(info_bj.iterations))
+    # Non-symmetric operator (BiCGStab, right-preconditioned): the same map works.
+    x_bi, info_bi = _solve.bicgstab(apply, b, m, tol=1e-10, maxiter=2000)
+    assert bool(info_bi.converged)
+    np.testing.assert_allclose(x_bi, want, rtol=0, atol=1e-8 * np.abs(want).max())
+
+
+def test_forward_derivative_through_the_preconditioned_solve():
+    """d/ds of the solution with the network's stiffness scaled by s, through the
+    iterations and the coarse inverse, against finite differences."""
+    u, box, _, op, _ = _network(5)
+    sp = _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 2)
+    b = jnp.asarray(np.random.default_rng(6).normal(size=(N, 6)))
+    drag = jax.vmap(jnp.diag)(jnp.concatenate([jnp.full((N, 3), 6 * jnp.pi), jnp.full((N, 3), 8 * jnp.pi)], 1))
+
+    def solve(s):
+        o = op._replace(diag=drag + s * (op.diag - drag), upper=s * op.upper, lower=s * op.lower)
+        m = _tl.two_level_preconditioner(o, _solve.block_jacobi(o.diag), sp)
+        x, _ = _solve.pcg(lambda v: _apply(o, v), b, m, tol=1e-13, maxiter=3000)
+        return jnp.sum(x * x)
+
+    check_grads(solve, (jnp.asarray(0.7),), order=1, modes=["fwd"], atol=1e-7, rtol=1e-5)
