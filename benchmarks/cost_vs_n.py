@@ -5,7 +5,7 @@ pre-sheared by 0.05 strain (contacts form), then timed over --strain more.
 Prints ms per step, CG iterations and the fitted log-log slope; writes
 results/cost_vs_n.{json,md}.
 
-Usage: python benchmarks/cost_vs_n.py [--n 100 300 1000 3000] [--strain 0.05]
+Usage: python benchmarks/cost_vs_n.py [--n 100 300 1000 3000] [--strain 0.05] [--tag before]
 """
 import argparse
 import time
@@ -33,6 +33,7 @@ def main():
     ap.add_argument("--n", type=int, nargs="+", default=[100, 300, 1000, 3000])
     ap.add_argument("--strain", type=float, default=0.05)
     ap.add_argument("--phi", type=float, default=0.45)
+    ap.add_argument("--tag", default=None, help="append _TAG to the name (runs of other code side by side)")
     args = ap.parse_args()
     out = []
     for n in args.n:
@@ -54,7 +55,7 @@ def main():
     table = "| N | steps | ms/step | us/(particle step) | max CG it | pair slots |\n|---|---|---|---|---|---|\n"
     table += "\n".join(f"| {r['N']} | {r['steps']} | {r['ms_per_step']:.3g} | {r['us_per_particle_step']:.3g} | {r['cg_iterations_max']} | {r['pairs']} |" for r in out)
     table += f"\n\nlog-log slope of ms/step against N: {slope:.2f} (1 = linear); peak RSS {peak_rss_mb():.0f} MiB"
-    write("cost_vs_n", {"rows": out, "slope": slope}, table)
+    write("cost_vs_n" + ("" if args.tag is None else f"_{args.tag}"), {"rows": out, "slope": slope}, table)
 
 
 if __name__ == "__main__":
