@@ -835,8 +835,8 @@ def _strain_stresslets(d, a_i, a_j, f1, f2, e, eta):
     s20 = (20.0 / 3.0) * jnp.pi * eta
 
     def m_dot_e(f, a):
-        out = f["XM11"] + f["XM12"], f["YM11"] + f["YM12"]
-        s = out[0][..., None, None] * d0 + out[1][..., None, None] * d1
+        x, y = f["XM11"] + f["XM12"], f["YM11"] + f["YM12"]
+        s = x[..., None, None] * d0 + y[..., None, None] * d1
         if "ZM11" in f:
             s = s + (f["ZM11"] + f["ZM12"])[..., None, None] * d2
         return (s20 * a**3)[..., None, None] * s
@@ -927,9 +927,11 @@ class SolverBlocks(NamedTuple):
       gives su @ V from them.
 
     The full R_FE, R_SU and R_SE tensors (108, 216 and 162 numbers per pair) are
-    never formed: building them was 0.8 of the lubrication blocks' cost
-    (1.97 -> 0.37 ms at 1240 pairs, benchmarks/step_cost_breakdown.py), while
-    the solve needs them only contracted with the one E and the one V.
+    never formed: the solve needs them only contracted with the one E and the
+    one V, and building them was most of the blocks' cost (the blocks of the
+    LF-DEM scene took 2.34 / 1.37 ms with them, 0.88 / 0.76 ms without:
+    benchmarks/step_cost_breakdown.py --tag before / after, docs/numerics.md
+    "The velocity solve").
     Linear in the scalar functions, so a mask multiplies every field but ``d``.
     """
 

@@ -31,13 +31,13 @@ import jax
 import jax.numpy as jnp
 
 from . import clusters as _clusters
-from . import two_level as _two_level
 from . import contact as _law
 from . import contact_forces as _cf
 from . import hydrodynamics as _hyd
 from . import neighbours as _nb
 from . import observables as _obs
 from . import solve as _solve
+from . import two_level as _two_level
 from .state import Evaluation
 
 __all__ = ["SolveSettings", "FlowSolution", "FlowSolver", "near_field_solver", "far_field_solver", "solve_flow",
@@ -58,8 +58,8 @@ class SolveSettings:
       are in range at phi = 0.40, 0.21 at 0.45, at most 0.245 at 0.50 and
       0.53 over the campaigns' snapshots); more is reported as overflow and the
       caller reallocates (jaxsusp.neighbours.advance_until). Every pair
-      product runs over all K slots: 0.3 rather than 0.4 took 0.80x the time
-      per step (docs/numerics.md "Pairs in range").
+      product runs over all K slots: 0.3 rather than 0.4 took 0.79x the time
+      per step at phi 0.45 and 0.85x at 0.53 (docs/numerics.md "Pairs in range").
     preconditioner: of the near-field CG, "block_jacobi" (each particle's
       6 x 6 block), "cluster" (exact blocks of clusters of up to
       2**cluster_rounds strongly coupled particles, jaxsusp.clusters) or

@@ -9,7 +9,7 @@ from jax.test_util import check_grads
 
 from jaxsusp import solve as _solve
 from jaxsusp import two_level as _tl
-from jaxsusp.hydrodynamics import SplitOperator
+from jaxsusp.hydrodynamics import SplitOperator, near_field_model
 from jaxsusp.neighbours import box_matrix
 
 N = 60
@@ -57,10 +57,8 @@ def _network(seed=0, stiff=400.0, offset=0.3):
     return u, box, x, op, a_dense
 
 
-def _apply(op, v):
-    out = jnp.einsum("nab,nb->na", op.diag, v)
-    return (out.at[op.i].add(jnp.einsum("pab,pb->pa", op.upper, v[op.j]))
-            .at[op.j].add(jnp.einsum("pab,pb->pa", op.lower, v[op.i])))
+# The product of a SplitOperator (it reads nothing of the model but the operator).
+_apply = near_field_model(jnp.ones(N), lubrication=False).apply_split
 
 
 def test_cell_rigid_motion():
