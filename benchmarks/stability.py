@@ -11,7 +11,8 @@ automatic step) over the hazards of the model:
 * stress control: Sigma12/Sigma_c = eta_S Gamma in {1e-2, 1, 1e2};
 * volume fraction: phi = 0.3 .. 0.56;
 * constant friction mu = 0 .. 10 and inf;
-* the Brizmer law (eq. 2.11), which diverges as Fn -> 0, at Gamma = 1e-3, 1, 1e3.
+* the Brizmer law (eq. 2.11), which diverges as Fn -> 0, at Gamma = 1e-3, 1, 1e3;
+* the FCM far field (N = 60 at least) at Gamma = 1e-2, 1, 1e2.
 
 Recorded per case: NaN/inf anywhere (``cs.finite`` of every chunk), the
 smallest gap over hr (the asperity wall must keep it above 0.2), the largest CG
@@ -88,6 +89,10 @@ def cases(n):
         out.append((f"mu={mu:g}", "constant mu", {**base, "mu": ("constant", mu)}))
     for g in (1e-3, 1.0, 1e3):
         out.append((f"brizmer Gamma={g:g}", "Brizmer law", {**base, "mu": ("brizmer", 0.27, 0.35), "reduced_shear_rate": g}))
+    # FCM far field: N >= 60, the smallest box that holds its lubrication cut-off of 1 at phi 0.45.
+    for g in (1e-2, 1.0, 1e2):
+        out.append((f"far field Gamma={g:g}", "far field",
+                    {**base, "far_field": True, "n_particles": max(60, n), "reduced_shear_rate": g}))
     return out
 
 

@@ -58,8 +58,10 @@ round trips reported), right-preconditioned by a two-level scheme:
 * one level, the near-field preconditioner P_near (block diagonal in V, S):
 
     V: (D + R_corr)^-1 D  (the near-field resistance, D the drag: inner PCG
-       with the near-field block-Jacobi preconditioner; exact for the
-       lubrication-stiff pairs since A ~ D^-1 (D + R_corr) when M ~ D^-1),
+       with the near-field block-Jacobi preconditioner, BiCGStab where the
+       load-coupled springs of the consistent step make R_corr non-symmetric;
+       exact for the lubrication-stiff pairs since A ~ D^-1 (D + R_corr)
+       when M ~ D^-1),
     S: the isolated-sphere inverse (20/3) pi eta a^3 of M_SS;
 
   it misses the many-body far field (M - D^-1, the V-S coupling, the periodic
@@ -81,8 +83,8 @@ Stress: S_h = S_FCM (the rigidity stresslets of (*), isolated-sphere Einstein
 stresslet included) + the correction's pair stresslets -R_SU^corr V +
 gammadot R_SE^corr : E_hat; contact stresslets are added by the caller.
 
-Cost per solve: 1 (right-hand side) + GMRES iterations + restarts + 1 (true
-residual) FFT round trips, reported in CoupledInfo.fft_round_trips, plus
+Cost per solve: 1 (right-hand side) + GMRES iterations + restarts (+ 1 with
+true_residual) FFT round trips, reported in CoupledInfo.fft_round_trips, plus
 coarse_iterations coarse round trips per GMRES iteration
 (CoupledInfo.coarse_round_trips).
 """
@@ -112,10 +114,12 @@ class CoupledInfo(NamedTuple):
 
     iterations: GMRES iterations (one FFT round trip each).
     restarts: GMRES cycles run.
-    residual: true relative residual |rhs - A x| / |rhs| of (*), recomputed.
+    residual: relative residual |rhs - A x| / |rhs| of (*): GMRES's
+      least-squares estimate, or recomputed (far_field_model(true_residual=True)).
     converged: residual <= 10 gmres_tol.
     fft_round_trips: FFT round trips of the whole solve.
-    preconditioner_iterations: inner near-field PCG iterations (no FFT).
+    preconditioner_iterations: inner near-field PCG (BiCGStab where not
+      symmetric) iterations (no FFT).
     coarse_round_trips: FFT round trips on the coarse grid of the two-level
       preconditioner (0 without it).
     """
@@ -168,6 +172,11 @@ class FarFieldModel:
     coarse: _fcm.FCMSolver | None = None
 
 
+# Largest relative target of the warm-started correction's GMRES (see solve):
+# a derivative's solve is at least this accurate.
+TANGENT_RTOL = 1e-2
+
+
 def far_field_model(
     radii,
     box_length: float,
@@ -187,6 +196,7 @@ def far_field_model(
     coarse_grid: int | str | None = "auto",
     coarse_iterations: int = 10,
     coarse_window_tol: float | None = 3e-2,
+    true_residual: bool = False,
 ) -> FarFieldModel:
     """Build the coupled far-field solve (eta0 = 1, lengths in a1).
 
@@ -225,6 +235,10 @@ def far_field_model(
         (4 at N = 200, phi 0.4; 7 at N = 300, phi 0.5 with 421 contacts) and
         makes the solve 1.5x faster than window_tol's windows without
         contacts, 1.1x with; 1e-1 triples the outer iterations.
+      true_residual: CoupledInfo.residual recomputed from the solution (one
+        fine round trip more per solve); False: GMRES's own least-squares
+        residual, equal to it in exact arithmetic (tests/test_farfield.py
+        compares the two).
       lubrication: build the near-field correction (near_field, correction).
       gap_cutoff, taper, xi_floor: of the correction, as
         lubrication.pair_resistance (gap_cutoff in units of the pair's mean
@@ -277,7 +291,7 @@ def far_field_model(
         return jnp.concatenate([v.reshape(-1), s.reshape(-1)])
 
     def solve(positions, strain_offset, near_apply, near_precondition, forcing, gammadot, v_guess=None,
-              s_guess=None):
+              s_guess=None, near_symmetric=True):
         """Coupled velocity solve (*) at one configuration.
 
         Args:
@@ -293,6 +307,11 @@ def far_field_model(
           s_guess: (N, 3, 3) warm start of S (None: the isolated-sphere
             stresslets gammadot (20/3) pi a^3 E_hat, the dilute solution); the
             previous step's S saves ~15 % of the iterations (39 -> 33 at N = 200).
+          near_symmetric: near_apply is symmetric (static). False (the
+            load-coupled springs of the consistent step): the inner solve of
+            P_near is BiCGStab; CG there breaks down on the non-symmetric
+            springs of stiff contacts (NaN velocities at Gamma = 0.01, N = 60,
+            phi 0.45, mu 1; tests/test_farfield.py).
         Returns:
           CoupledSolution(V, S_FCM, info).
         """
@@ -317,12 +336,16 @@ def far_field_model(
 
         def precondition_near(r):
             r_v, r_s = split(r)
+            jacobi = near_precondition(drag * r_v)
             if precondition_maxiter == 0:
-                z_v, its = near_precondition(drag * r_v), jnp.zeros((), jnp.int32)
+                z_v, its = jacobi, jnp.zeros((), jnp.int32)
             else:
-                z_v, info = _solve.pcg(near_apply, drag * r_v, near_precondition,
-                                       tol=precondition_tol, maxiter=precondition_maxiter, true_residual=False)
+                inner = _solve.pcg if near_symmetric else _solve.bicgstab
+                z_v, info = inner(near_apply, drag * r_v, near_precondition,
+                                  tol=precondition_tol, maxiter=precondition_maxiter, true_residual=False)
                 its = info.iterations
+                # A breakdown of the inner solve must not reach the outer iteration.
+                z_v = jnp.where(jnp.all(jnp.isfinite(z_v)), z_v, jacobi)
             # counts: (near-field PCG iterations, coarse-grid FFT round trips)
             return join(z_v, einstein_scale[:, None, None] * project(r_s)), jnp.stack([its, jnp.zeros_like(its)])
 
@@ -336,20 +359,38 @@ def far_field_model(
 
             def precondition(r):
                 # A fixed number of coarse iterations (tolerance 0): the same work every call.
-                z, its, _, inner = fgmres(matvec_c, r, precondition_near, None, 0.0, coarse_iterations, 1)
+                z, its, _, inner, _ = fgmres(matvec_c, r, precondition_near, None, 0.0, coarse_iterations, 1)
                 return z, inner.at[1].add(its)
 
         w_b, e_b = mobility(forcing, jnp.zeros((n, 3, 3), forcing.dtype))
         rhs = join(w_b, project(e_inf[None] + e_b))
         v0 = jnp.zeros((n, 6), forcing.dtype) if v_guess is None else v_guess
         x0 = join(v0, gammadot * einstein if s_guess is None else s_guess)
-        x, its, cycles, inner = fgmres(matvec, rhs, precondition, x0, gmres_tol, restart, max_restarts)
-        rhs_norm = _norm(rhs)
-        res = _norm(rhs - matvec(x)) / jnp.where(rhs_norm > 0, rhs_norm, 1.0)
-        res = jnp.where(rhs_norm > 0, res, 0.0)
+        # x = x0 + A^-1 (rhs - A x0), differentiated implicitly (custom_linear_solve:
+        # dx = A^-1 (d rhs - dA x)), not through the iterations, whose tangent
+        # overflows where the inner BiCGStab nears a breakdown (d eta / d ln Lc
+        # ~1e78 at Gamma = 100, benchmarks/stability.py "far field"). The
+        # correction is solved to the absolute residual gmres_tol |rhs|; that
+        # relative target is a constant of the solve, capped at TANGENT_RTOL so
+        # that a derivative's solve (the same target relative to its own
+        # right-hand side) stays accurate after a very good warm start.
+        r0 = rhs - matvec(x0)
+        rhs_norm, r0_norm = _norm(rhs), _norm(r0)
+        rel = jax.lax.stop_gradient(jnp.minimum(gmres_tol * rhs_norm / jnp.where(r0_norm > 0, r0_norm, 1.0),
+                                                TANGENT_RTOL))
+
+        def correction_solve(mv, b):
+            dx, its_, cycles_, inner_, estimate_ = fgmres(mv, b, precondition, None, rel, restart, max_restarts)
+            return dx, (its_, cycles_, inner_, estimate_)
+
+        dx, (its, cycles, inner, estimate) = jax.lax.custom_linear_solve(matvec, r0, correction_solve, has_aux=True)
+        x = x0 + dx
+        left = _norm(rhs - matvec(x)) if true_residual else estimate
+        res = jnp.where(rhs_norm > 0, left / jnp.where(rhs_norm > 0, rhs_norm, 1.0), 0.0)
         v, s = split(x)
         info = CoupledInfo(iterations=its, restarts=cycles, residual=res, converged=res <= 10 * gmres_tol,
-                           fft_round_trips=its + cycles + 2, preconditioner_iterations=inner[0],
+                           fft_round_trips=its + cycles + 1 + int(true_residual),
+                           preconditioner_iterations=inner[0],
                            coarse_round_trips=inner[1])
         return CoupledSolution(v, project(s), info)
 

@@ -106,17 +106,21 @@ def make_simulation(
     load_coupling: bool | None = None,
     lubrication_midpoint: bool | None = None,
     nonsymmetric_solver: str = "bicgstab",
+    far_field_tol: float | None = None,
 ):
     """Build the pure functions of a scene.
 
     Args:
       scene: jaxsusp.Scene. Its :attr:`~jaxsusp.Scene.structure` decides the
         compiled program; scenes of equal structure and settings share it.
-      cg_tol: relative residual of the velocity solve (CG near field, GMRES
-        with the far field). 1e-4 would be enough at Gamma >= 1 but biases the
+      cg_tol: relative residual of the near-field velocity solve (CG; the
+        far field's GMRES takes far_field_tol). 1e-4 would be enough at Gamma >= 1 but biases the
         stick/slip of elastic contacts at Gamma = 0.01 (benchmarks/solver_tolerance.py,
         docs/numerics.md "The velocity solve"), so the default stays 1e-6.
         Derivatives through short runs (inverse) use 1e-9.
+      far_field_tol: relative residual of the far field's GMRES; None:
+        10 cg_tol (jaxsusp.velocity.FAR_FIELD_TOL_FACTOR, where the measured
+        velocity errors behind it are).
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
         cluster_rounds, coarse_cells, load_coupling, lubrication_midpoint,
         nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
@@ -141,7 +145,8 @@ def make_simulation(
     lubrication_midpoint = structure.consistent_step if lubrication_midpoint is None else bool(lubrication_midpoint)
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds,
                                load_coupling=load_coupling, lubrication_midpoint=lubrication_midpoint,
-                               nonsymmetric_solver=nonsymmetric_solver, coarse_cells=coarse_cells)
+                               nonsymmetric_solver=nonsymmetric_solver, coarse_cells=coarse_cells,
+                               far_field_tol=far_field_tol)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     # The key holds the tolerance and the options in use (given here or by the scene;
@@ -173,7 +178,8 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
     if structure.far_field:
         from . import farfield as _farfield
 
-        ff = _farfield.far_field_model(radii_np, L, gmres_tol=solve.cg_tol, lubrication=lub, gap_cutoff=gap_cut)
+        ff = _farfield.far_field_model(radii_np, L, gmres_tol=solve.far_field_gmres_tol, lubrication=lub,
+                                       gap_cutoff=gap_cut)
         if lub:
             # Lubrication minus FCM's own pair resistance (jaxsusp.fcm_pair), same interface.
             hydro = ff.near_field

@@ -112,26 +112,36 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
       precondition: r -> (z, counts), z ~ A^-1 r (may vary between calls);
         counts: int array (any fixed shape) of the preconditioner's own work,
         summed over the calls.
-      x0: (n,) initial guess, or None: zero, and then, with max_restarts = 1,
-        no product for the initial residual (it is b).
-      rtol: stop when the residual estimate |b - A x| <= rtol |b|.
+      x0: (n,) initial guess, or None: zero, and then no product for the
+        initial residual (it is b).
+      rtol: stop when the residual estimate |b - A x| <= rtol |b| (may be traced).
       restart: Krylov dimension per cycle (static); max_restarts: cycle cap (static).
     Returns:
-      (x, iterations, cycles, counts summed). Gram-Schmidt is classical with
-      one re-orthogonalisation (CGS2), vectorised over the masked basis.
+      (x, iterations, cycles, counts summed, estimate): estimate is the
+      least-squares residual |b - A x| of the last cycle (exact in exact
+      arithmetic for a flexible preconditioner too, since A Z = V H holds by
+      construction). Gram-Schmidt is classical with one re-orthogonalisation
+      (CGS2), vectorised over the masked basis.
     """
     n = b.shape[0]
     b_norm = _vnorm(b)
     target = rtol * jnp.where(b_norm > 0, b_norm, 1.0)
     rows = jnp.arange(restart + 1)
 
-    residual_is_b = x0 is None and max_restarts == 1
+    from_zero = x0 is None
     if x0 is None:
         x0 = jnp.zeros_like(b)
 
+    def residual(x, cycles):
+        if not from_zero:
+            return b - matvec(x)
+        if max_restarts == 1:
+            return b
+        return jax.lax.cond(cycles == 0, lambda x_: b, lambda x_: b - matvec(x_), x)
+
     def cycle(carry):
         x, its, cycles, inner, _ = carry
-        r = b if residual_is_b else b - matvec(x)
+        r = residual(x, cycles)
         beta = _vnorm(r)
         q = r / jnp.where(beta > 0, beta, 1.0)
         basis = jnp.zeros((restart + 1, n), b.dtype).at[0].set(q)
@@ -191,9 +201,9 @@ def fgmres(matvec: Callable, b, precondition: Callable, x0, rtol: float, restart
 
     zero = jnp.zeros((), jnp.int32)
     counts = jnp.zeros(jax.eval_shape(precondition, b)[1].shape, jnp.int32)
-    x, its, cycles, inner, _ = jax.lax.while_loop(
+    x, its, cycles, inner, estimate = jax.lax.while_loop(
         more, cycle, (x0, zero, zero, counts, jnp.asarray(jnp.inf, b.dtype)))
-    return x, its, cycles, inner
+    return x, its, cycles, inner, estimate
 
 
 def gmres(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array | None = None, tol: float = 1e-8,
@@ -210,8 +220,8 @@ def gmres(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Array
     restart = min(restart, maxiter)
     flat = lambda f: lambda v: f(v.reshape(shape)).reshape(-1)  # noqa: E731
     zero = jnp.zeros((), jnp.int32)
-    x, its, _, _ = fgmres(flat(apply_a), b.reshape(-1), lambda r: (flat(precondition)(r), zero),
-                          None if x0 is None else x0.reshape(-1), tol, restart, max(-(-maxiter // restart), 1))
+    x, its, _, _, _ = fgmres(flat(apply_a), b.reshape(-1), lambda r: (flat(precondition)(r), zero),
+                             None if x0 is None else x0.reshape(-1), tol, restart, max(-(-maxiter // restart), 1))
     x = x.reshape(shape)
     return x, _report(b - apply_a(x), b, its, tol)
 

@@ -44,12 +44,24 @@ __all__ = ["SolveSettings", "FlowSolution", "FlowSolver", "near_field_solver", "
            "make_evaluate"]
 
 
+# The far field's GMRES tolerance per unit cg_tol. Its two-level preconditioned
+# operator is well conditioned, so its residual maps onto the velocity error
+# about as the near field's CG does (benchmarks/solver_tolerance.py --far-field,
+# N = 200, phi 0.45, mu 1, worst of 6 states against 1e-10: velocity error
+# 4.0e-5 at 1e-6, 4.2e-4 at 1e-5, 1.9e-3 at 1e-4; eta 1e-6, 2.2e-5, 1.2e-4).
+# 10 keeps the velocity error under the 1e-3 of the FCM discretisation itself
+# (8.5e-4) at 3.7 GMRES iterations per step instead of 5.
+FAR_FIELD_TOL_FACTOR = 10.0
+
+
 @dataclasses.dataclass(frozen=True)
 class SolveSettings:
     """Settings of the velocity solve (static).
 
     cg_tol, cg_maxiter: CG (near field) or GMRES (far field) relative residual
       and cap (jaxsusp.simulate.make_simulation documents the default).
+    far_field_tol: relative residual of the far field's GMRES; None:
+      FAR_FIELD_TOL_FACTOR cg_tol (``far_field_gmres_tol``).
     direct_fallback: where CG does not converge within cg_maxiter (a stiff,
       jammed contact network), solve the same system by dense Cholesky
       (N <= 500, near field only; counted in ChunkStats.direct_solves).
@@ -73,7 +85,8 @@ class SolveSettings:
       and a sliding contact's limit mu(Fn) Fn change with delta). The
       operator is then not symmetric: solved by ``nonsymmetric_solver``
       ("bicgstab" or "gmres", jaxsusp.solve) with cg_tol and cg_maxiter, the
-      dense fallback by LU. The far field's GMRES takes it as it is.
+      dense fallback by LU. The far field's GMRES takes it as it is; the inner
+      near-field solve of its preconditioner is then BiCGStab too.
     lubrication_midpoint: the implicit step's lubrication (and its
       stresslets) at the midpoint of the step as the warm start predicts it
       (pairs moved by dt/2 at the guess's velocities, no gap closed by more
@@ -97,8 +110,19 @@ class SolveSettings:
     load_coupling: bool = False
     lubrication_midpoint: bool = False
     nonsymmetric_solver: str = "bicgstab"
+    far_field_tol: float | None = None
 
     def __post_init__(self):
+        if self.far_field_tol is not None and not 0.0 < self.far_field_tol < 1.0:
+            raise ValueError(f"SolveSettings: far_field_tol = {self.far_field_tol!r} must lie in (0, 1)")
+        if not 0.0 < self.far_field_gmres_tol < 1.0:
+            raise ValueError(f"SolveSettings: the far field's GMRES tolerance {FAR_FIELD_TOL_FACTOR:g} cg_tol = "
+                             f"{self.far_field_gmres_tol!r} must lie in (0, 1): give far_field_tol")
+
+    @property
+    def far_field_gmres_tol(self) -> float:
+        """The far field's GMRES relative residual: far_field_tol, or FAR_FIELD_TOL_FACTOR cg_tol."""
+        return FAR_FIELD_TOL_FACTOR * self.cg_tol if self.far_field_tol is None else self.far_field_tol
         if self.preconditioner not in ("block_jacobi", "cluster", "two_level"):
             raise ValueError(f"SolveSettings: preconditioner = {self.preconditioner!r} is not one of "
                              "'block_jacobi', 'cluster', 'two_level'")
@@ -183,13 +207,15 @@ def near_field_solver(hydro, nf, op, precond, *, iterative_needed: bool, direct_
     return FlowSolver(solve, superpose, None)
 
 
-def far_field_solver(ff, hydro, nf, x_cart, offset, op, precond):
+def far_field_solver(ff, hydro, nf, x_cart, offset, op, precond, *, symmetric: bool = True):
     """GMRES on the FCM far field coupled with the near-field correction (jaxsusp.farfield):
-    (I + M R_corr) V = M b + V_shear, R_corr = ``op`` (a hydrodynamics.SplitOperator) minus drag."""
+    (I + M R_corr) V = M b + V_shear, R_corr = ``op`` (a hydrodynamics.SplitOperator) minus drag.
+    symmetric: False where ``op`` is not (load-coupled springs): the preconditioner's
+    inner near-field solve is then BiCGStab instead of CG."""
     apply = lambda v: hydro.apply_split(op, v)  # noqa: E731
 
     def solve(b, g, x0, s0=None):
-        sol = ff.solve(x_cart, offset, apply, precond, b, g, x0, s0)
+        sol = ff.solve(x_cart, offset, apply, precond, b, g, x0, s0, near_symmetric=symmetric)
         # FCM stresslets (Einstein part included) + the correction's pair part.
         s_tot = sol.stresslets + hydro.stresslets(nf, sol.velocity, g) - g * ff.einstein
         return FlowSolution(sol.velocity, s_tot, sol.info, sol.stresslets, jnp.zeros((), bool))
@@ -430,7 +456,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
 
         if ff is not None:
             x_cart = _nb.to_cartesian(state.u, L, state.offset)
-            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, split_op, precond)
+            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, split_op, precond,
+                                      symmetric=not (coupled and implicit))
         else:
             dense = (lambda: hydro.dense(op)) if use_direct else None
             solver = near_field_solver(hydro, nf, split_op, precond, iterative_needed=lub or implicit,

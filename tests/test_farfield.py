@@ -251,7 +251,8 @@ def test_coupled_solve_balances_forces_and_matches_fcm_mobility(rate_run):
     R_corr V fed to fcm.mobility (its own stresslet CG) returns V and S."""
     sim, state, ev = rate_run
     assert bool(ev.info["converged"]) and float(ev.info["balance"]) < 1e-5
-    assert int(ev.info["fft_round_trips"]) == int(ev.info["iterations"]) + 3  # one GMRES cycle
+    # One GMRES cycle: the right-hand side, the initial residual and one trip per iteration.
+    assert int(ev.info["fft_round_trips"]) == int(ev.info["iterations"]) + 2
     L = sim.box_length
     radii = jnp.asarray(sim.radii)
     x = neighbours.to_cartesian(state.u, L, state.offset)
@@ -311,6 +312,86 @@ def test_stress_control_reaches_the_imposed_stress_and_matches_rate_control(rate
     assert sim.evaluate._cache_size() == size
     assert float(ev_r.obs["eta"] * ev_r.gammadot) == pytest.approx(sigma, rel=1e-4)
     np.testing.assert_allclose(ev_r.v, ev.v, rtol=0, atol=1e-4 * float(jnp.max(jnp.abs(ev.v))))
+
+
+def _stiff_nonsymmetric_pair(k=1e4, slip=3.0):
+    """Two unit spheres at gap 0.01 in the pair box, and a near-field operator
+    drag + k (v_i - v_j) A with A = n n^T + slip t n^T: a stiff spring whose
+    tangential force follows the normal compression, the non-symmetric pair
+    block of the consistent step's load-coupled sliding contacts."""
+    c = np.full(3, 0.5 * PAIR_BOX) + 0.123
+    x = jnp.asarray(np.stack([c - 0.5 * 2.01 * PAIR_DIR, c + 0.5 * 2.01 * PAIR_DIR]))
+    n_hat = PAIR_DIR
+    t_hat = np.cross(n_hat, [0.0, 0.0, 1.0])
+    t_hat /= np.linalg.norm(t_hat)
+    a = k * (np.outer(n_hat, n_hat) + slip * np.outer(t_hat, n_hat))
+    block = np.zeros((12, 12))
+    block[:3, :3], block[:3, 6:9], block[6:9, :3], block[6:9, 6:9] = a, -a, -a, a
+    return x, jnp.asarray(block)
+
+
+def test_nonsymmetric_near_field_operator_is_solved_without_breakdown():
+    """Load-coupled springs make the near-field operator non-symmetric; the
+    preconditioner's inner solve is then BiCGStab (near_symmetric=False). CG
+    there broke down at Gamma = 0.01 (NaN velocities, benchmarks/stability.py
+    "far field"). The coupled solution equals the one reached without any inner
+    Krylov solve (one level, block Jacobi only), its recomputed residual meets
+    the tolerance, and the inner solve converges in a few iterations per call
+    (CG on this operator runs to its cap of 200 at most calls: 14020 inner
+    iterations for 90 calls, 9 outer iterations instead of 6)."""
+    x, block = _stiff_nonsymmetric_pair()
+    forcing = jnp.asarray(np.random.default_rng(3).normal(size=(2, 6)))
+
+    def solution(near_symmetric=False, **model):
+        ff = farfield.far_field_model(np.ones(2), PAIR_BOX, fcm_tol=1e-3, gmres_tol=1e-9, lubrication=False,
+                                      **model)
+        drag = ff.drag
+
+        def near_apply(v):
+            return drag * v + (block @ v.reshape(-1)).reshape(2, 6)
+
+        diag = jnp.stack([jnp.diag(drag[0]) + block[:6, :6], jnp.diag(drag[1]) + block[6:, 6:]])
+        precond = _solve.block_jacobi(diag)
+        return jax.jit(lambda x, f: ff.solve(x, 0.0, near_apply, precond, f, 1.0,
+                                             near_symmetric=near_symmetric))(x, forcing)
+
+    two_level = solution(coarse_grid="auto")
+    reference = solution(coarse_grid=None, precondition_maxiter=0, max_restarts=40)
+    for sol in (two_level, reference):
+        assert bool(jnp.all(jnp.isfinite(sol.velocity))) and bool(sol.info.converged)
+        assert float(sol.info.residual) < 1e-8
+    # One P_near call per coarse iteration.
+    assert int(two_level.info.preconditioner_iterations) <= 5 * int(two_level.info.coarse_round_trips)
+    np.testing.assert_allclose(two_level.velocity, reference.velocity, rtol=1e-6,
+                               atol=1e-6 * float(jnp.max(jnp.abs(reference.velocity))))
+    np.testing.assert_allclose(two_level.stresslets, reference.stresslets, rtol=1e-6,
+                               atol=1e-6 * float(jnp.max(jnp.abs(reference.stresslets))))
+
+
+def test_gmres_residual_estimate_equals_the_recomputed_residual():
+    """CoupledInfo.residual is GMRES's least-squares estimate by default (one fine
+    round trip fewer per solve); with a flexible two-level preconditioner it is
+    still the true residual of (*): the recomputed one (true_residual=True)
+    agrees to 1e-3 at tolerances 1e-4 and 1e-6 (measured: 3e-10 and 9e-8)."""
+    x, block = _stiff_nonsymmetric_pair()
+    forcing = jnp.asarray(np.random.default_rng(5).normal(size=(2, 6)))
+    for tol in (1e-4, 1e-6):
+        res = []
+        for true_residual in (False, True):
+            ff = farfield.far_field_model(np.ones(2), PAIR_BOX, fcm_tol=1e-3, gmres_tol=tol, lubrication=False,
+                                          true_residual=true_residual)
+            drag = ff.drag
+
+            def near_apply(v, drag=drag):
+                return drag * v + (block @ v.reshape(-1)).reshape(2, 6)
+
+            diag = jnp.stack([jnp.diag(drag[0]) + block[:6, :6], jnp.diag(drag[1]) + block[6:, 6:]])
+            precond = _solve.block_jacobi(diag)
+            sol = jax.jit(lambda x, f: ff.solve(x, 0.0, near_apply, precond, f, 1.0, near_symmetric=False))(x, forcing)
+            res.append((float(sol.info.residual), int(sol.info.fft_round_trips)))
+        (estimate, trips), (recomputed, trips_true) = res
+        assert 0 < recomputed <= tol and trips_true == trips + 1
+        assert estimate == pytest.approx(recomputed, rel=1e-3)
 
 
 def test_bad_input_raises():
