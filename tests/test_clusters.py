@@ -8,8 +8,10 @@ from jax.test_util import check_grads
 
 from jaxsusp import clusters as _cl
 from jaxsusp import solve as _solve
+from jaxsusp.hydrodynamics import NearField, near_field_model
 
 N = 14
+_MODEL = near_field_model(jnp.ones(N), lubrication=False)
 
 
 def _system(seed=0, stiff=200.0):
@@ -33,14 +35,9 @@ def _system(seed=0, stiff=200.0):
     return drag, i, j, fu
 
 
-def _dense(drag, i, j, fu):
-    a = np.diag(drag.reshape(-1))
-    for k in range(len(i)):
-        if i[k] == j[k]:
-            continue
-        rows = np.r_[6 * i[k]:6 * i[k] + 6, 6 * j[k]:6 * j[k] + 6]
-        a[np.ix_(rows, rows)] += fu[k]
-    return a
+def _dense(i, j, fu):
+    """The system as a dense (6N, 6N) matrix (the drag of unit spheres, as _system's)."""
+    return np.asarray(_MODEL.dense(NearField(jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu), None, None, None, None)))
 
 
 def _diag(a):
@@ -50,7 +47,7 @@ def _diag(a):
 @pytest.mark.parametrize("rounds", [1, 2, 3])
 def test_clusters_follow_strong_pairs_and_respect_the_size_cap(rounds):
     drag, i, j, fu = _system()
-    a = _dense(drag, i, j, fu)
+    a = _dense(i, j, fu)
     diag = jnp.asarray(_diag(a))
     s = _cl._pair_strength(diag, jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu))
     lab = np.asarray(_cl.cluster_labels(s, jnp.asarray(i), jnp.asarray(j), N, rounds, 0.05))
@@ -77,7 +74,7 @@ def test_clusters_follow_strong_pairs_and_respect_the_size_cap(rounds):
 @pytest.mark.parametrize("rounds", [1, 2])
 def test_preconditioner_is_the_exact_inverse_of_the_cluster_blocks(rounds):
     drag, i, j, fu = _system(1)
-    a = _dense(drag, i, j, fu)
+    a = _dense(i, j, fu)
     diag = jnp.asarray(_diag(a))
     m_inv = _cl.cluster_block_jacobi(diag, jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu), rounds=rounds)
     s = _cl._pair_strength(diag, jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu))
@@ -92,7 +89,7 @@ def test_preconditioner_is_the_exact_inverse_of_the_cluster_blocks(rounds):
 
 def test_cg_reaches_the_same_solution_in_fewer_iterations():
     drag, i, j, fu = _system(3, stiff=2000.0)
-    a = jnp.asarray(_dense(drag, i, j, fu))
+    a = jnp.asarray(_dense(i, j, fu))
     diag = jnp.asarray(_diag(np.asarray(a)))
     b = jnp.asarray(np.random.default_rng(4).normal(size=(N, 6)))
     apply = lambda v: (a @ v.reshape(-1)).reshape(N, 6)  # noqa: E731

@@ -9,22 +9,24 @@ from jax.test_util import check_grads
 
 from jaxsusp import solve as _solve
 from jaxsusp import two_level as _tl
-from jaxsusp.hydrodynamics import SplitOperator, near_field_model
+from jaxsusp.hydrodynamics import NearField, near_field_model
 from jaxsusp.neighbours import box_matrix
 
 N = 60
 L = 7.0
+# Unit spheres' drag (6 pi, 8 pi); the pair blocks are the tests' own.
+_model = near_field_model(jnp.ones(N), lubrication=False)
 
 
 def _network(seed=0, stiff=400.0, offset=0.3):
     """Drag plus a percolating network of stiff pairs that resist only the pair's
     relative translation (as squeeze lubrication does): collective translations of
-    connected groups are soft, the low modes block Jacobi leaves."""
+    connected groups are soft, the low modes block Jacobi leaves. Returns
+    (u, box, x, the operator split as the solver uses it, its dense matrix)."""
     rng = np.random.default_rng(seed)
     u = rng.uniform(0.0, 1.0, (N, 3))
     box = np.asarray(box_matrix(L, offset))
     x = u @ box.T
-    drag = np.concatenate([np.full((N, 3), 6 * np.pi), np.full((N, 3), 8 * np.pi)], 1)
     pairs = []
     for a in range(N):
         for b in range(a + 1, N):
@@ -45,20 +47,12 @@ def _network(seed=0, stiff=400.0, offset=0.3):
         blk[0:3, 0:3] = blk[6:9, 6:9] = kk
         blk[0:3, 6:9] = blk[6:9, 0:3] = -kk
         fu[k] = blk
-    a_dense = np.diag(drag.reshape(-1))
-    for k in range(len(i)):
-        if i[k] == j[k]:
-            continue
-        rows = np.r_[6 * i[k]:6 * i[k] + 6, 6 * j[k]:6 * j[k] + 6]
-        a_dense[np.ix_(rows, rows)] += fu[k]
-    diag = np.stack([a_dense[6 * q:6 * q + 6, 6 * q:6 * q + 6] for q in range(N)])
-    op = SplitOperator(jnp.asarray(diag), jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu[:, :6, 6:]),
-                       jnp.asarray(fu[:, 6:, :6]))
-    return u, box, x, op, a_dense
+    nf = NearField(jnp.asarray(i), jnp.asarray(j), jnp.asarray(fu), None, None, None, None)
+    return u, box, x, _model.split(nf), np.asarray(_model.dense(nf))
 
 
 # The product of a SplitOperator (it reads nothing of the model but the operator).
-_apply = near_field_model(jnp.ones(N), lubrication=False).apply_split
+_apply = _model.apply_split
 
 
 def test_cell_rigid_motion():
