@@ -39,6 +39,16 @@ def write(name: str, payload: dict, table: str) -> None:
     print(table)
 
 
+def add_tag_argument(ap) -> None:
+    """--tag TAG: the results file gets _TAG appended (runs of other code side by side)."""
+    ap.add_argument("--tag", default=None, help="append _TAG to the name (runs of other code side by side)")
+
+
+def tagged(name: str, tag: str | None) -> str:
+    """``name``, or ``name_tag`` (see add_tag_argument)."""
+    return name if tag is None else f"{name}_{tag}"
+
+
 def rate_ensemble_point(sim, scene, gamma, members, preshear, window, observables):
     """Ensemble means of ``observables`` at reduced shear rate gamma (Lc = 6 pi / Gamma).
 
@@ -156,6 +166,31 @@ def best_in_turns(runs: dict, rounds: int) -> dict:
             jax.block_until_ready(ev(st, sim.params).v)
             best[name] = min(best[name], time.perf_counter() - t0)
     return best
+
+
+def add_interleaved_arguments(ap, repeats: int) -> None:
+    """--phi, --n, --preshear, --chunk, --repeats of interleaved_rows."""
+    ap.add_argument("--phi", type=float, nargs="+", default=[0.45, 0.53])
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--preshear", type=float, default=1.0)
+    ap.add_argument("--chunk", type=float, default=0.02)
+    ap.add_argument("--repeats", type=int, default=repeats)
+
+
+def interleaved_rows(args, label: str, variants: list) -> list:
+    """interleaved_chunk_times of ``variants`` ((name, make_simulation kwargs) pairs) on
+    the scene N = args.n, constant mu = 1, Gamma = 1 at each args.phi: one row per phi
+    and variant, {phi, N, <label>: name, **times}, printed as it comes."""
+    from jaxsusp.scene import Scene
+
+    rows = []
+    for phi in args.phi:
+        scene = Scene(phi=phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0)
+        timed = interleaved_chunk_times(scene, [kw for _, kw in variants], args.preshear, args.chunk, args.repeats)
+        for (name, _), t in zip(variants, timed):
+            rows.append({"phi": phi, "N": args.n, label: name, **t})
+            print(rows[-1], flush=True)
+    return rows
 
 
 def interleaved_chunk_times(scene, settings: list, preshear: float, chunk: float, repeats: int) -> list:

@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from _common import peak_rss_mb, write  # noqa: E402
+from _common import add_tag_argument, peak_rss_mb, tagged, write  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 from jaxsusp.neighbours import advance_until, capacity  # noqa: E402
@@ -33,7 +33,7 @@ def main():
     ap.add_argument("--n", type=int, nargs="+", default=[100, 300, 1000, 3000])
     ap.add_argument("--strain", type=float, default=0.05)
     ap.add_argument("--phi", type=float, default=0.45)
-    ap.add_argument("--tag", default=None, help="append _TAG to the name (runs of other code side by side)")
+    add_tag_argument(ap)
     args = ap.parse_args()
     out = []
     for n in args.n:
@@ -55,7 +55,7 @@ def main():
     table = "| N | steps | ms/step | us/(particle step) | max CG it | pair slots |\n|---|---|---|---|---|---|\n"
     table += "\n".join(f"| {r['N']} | {r['steps']} | {r['ms_per_step']:.3g} | {r['us_per_particle_step']:.3g} | {r['cg_iterations_max']} | {r['pairs']} |" for r in out)
     table += f"\n\nlog-log slope of ms/step against N: {slope:.2f} (1 = linear); peak RSS {peak_rss_mb():.0f} MiB"
-    write("cost_vs_n" + ("" if args.tag is None else f"_{args.tag}"), {"rows": out, "slope": slope}, table)
+    write(tagged("cost_vs_n", args.tag), {"rows": out, "slope": slope}, table)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from _common import peak_rss_mb, write  # noqa: E402
+from _common import add_tag_argument, peak_rss_mb, tagged, write  # noqa: E402
 from jaxsusp.neighbours import advance_until, capacity  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
@@ -41,7 +41,7 @@ def main():
     ap.add_argument("--phi", type=float, default=0.45)
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     ap.add_argument("--step-tol", type=float, default=None)
-    ap.add_argument("--tag", default=None)
+    add_tag_argument(ap)
     ap.add_argument("--solver", default=None, choices=["bicgstab", "gmres"],
                     help="the solver of the consistent step's non-symmetric system (make_simulation's "
                          "nonsymmetric_solver; default bicgstab); results/..._solver_S.*")
@@ -112,7 +112,7 @@ def main():
     table = "| quantity | value |\n|---|---|\n" + "\n".join(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows.items())
     name = "forward_lfdem_scene" + ("_rules" if args.rules else "" if args.step_tol is None else f"_step_tol_{args.step_tol:g}")
     name += "" if args.solver is None else f"_solver_{args.solver}"
-    write(name + ("" if args.tag is None else f"_{args.tag}"), rows, table)
+    write(tagged(name, args.tag), rows, table)
 
 
 if __name__ == "__main__":

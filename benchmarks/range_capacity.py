@@ -23,28 +23,16 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
-from _common import interleaved_chunk_times, write  # noqa: E402
-from jaxsusp.scene import Scene  # noqa: E402
+from _common import add_interleaved_arguments, add_tag_argument, interleaved_rows, tagged, write  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--phi", type=float, nargs="+", default=[0.45, 0.53])
-    ap.add_argument("--n", type=int, default=200)
+    add_interleaved_arguments(ap, repeats=40)
     ap.add_argument("--fractions", type=float, nargs="+", default=[0.4, 0.3, 0.25])
-    ap.add_argument("--preshear", type=float, default=1.0)
-    ap.add_argument("--chunk", type=float, default=0.02)
-    ap.add_argument("--repeats", type=int, default=40)
-    ap.add_argument("--tag", default=None, help="append _TAG to the name (runs of other code side by side)")
+    add_tag_argument(ap)
     args = ap.parse_args()
-    rows = []
-    for phi in args.phi:
-        scene = Scene(phi=phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0)
-        timed = interleaved_chunk_times(scene, [dict(range_fraction=f) for f in args.fractions], args.preshear,
-                                        args.chunk, args.repeats)
-        for f, t in zip(args.fractions, timed):
-            rows.append(dict(phi=phi, N=args.n, range_fraction=f, **t))
-            print(rows[-1], flush=True)
+    rows = interleaved_rows(args, "range_fraction", [(f, dict(range_fraction=f)) for f in args.fractions])
     base = {r["phi"]: r["ms_best"] for r in rows if r["range_fraction"] == args.fractions[0]}
     table = ("| phi | range_fraction | ms/step best | quartile 1 | median | x first (best) | steps | iterations | eta | "
              "list slots at the end |\n|---|---|---|---|---|---|---|---|---|---|\n")
@@ -55,7 +43,7 @@ def main():
     table += (f"\n\nN = {args.n}, constant mu = 1, Gamma = 1, after {args.preshear} strain; each fraction timed "
               f"{args.repeats} times over the same {args.chunk}-strain chunk, interleaved. More list slots at the end "
               "than at the start: the capacity overflowed and the list was reallocated (the chunk redone).")
-    write("range_capacity" + ("" if args.tag is None else f"_{args.tag}"), {"rows": rows}, table)
+    write(tagged("range_capacity", args.tag), {"rows": rows}, table)
 
 
 if __name__ == "__main__":

@@ -20,8 +20,8 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
+from _common import add_tag_argument, implicit_step_parts, tagged, write  # noqa: E402
 from _common import best_ms as _best_ms  # noqa: E402
-from _common import implicit_step_parts, write  # noqa: E402
 from jaxsusp import contact_forces as _cf  # noqa: E402
 from jaxsusp import neighbours as _nb  # noqa: E402
 from jaxsusp import solve as _solve  # noqa: E402
@@ -42,7 +42,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--strain", type=float, default=1.0)
-    ap.add_argument("--tag", default=None, help="append _TAG to the name (runs of other code side by side)")
+    add_tag_argument(ap)
     args = ap.parse_args()
     scene = Scene(phi=0.45, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0)
     x, _ = random_packing(scene)
@@ -89,7 +89,7 @@ def main():
              f"{st.y.shape[0]} listed slots; this state's solve: {iters} CG iterations.\n\n"
              "| piece | ms |\n|---|---|\n" + "\n".join(f"| {name} | {ms:.3f} |" for name, ms in rows)
              + f"\n\nEvaluation minus {iters} products: {fixed:.2f} ms of fixed cost per solve.")
-    write("step_cost_breakdown" + ("" if args.tag is None else f"_{args.tag}"), {"rows": rows, "iterations": iters, "fixed_ms": fixed}, table)
+    write(tagged("step_cost_breakdown", args.tag), {"rows": rows, "iterations": iters, "fixed_ms": fixed}, table)
 
 
 if __name__ == "__main__":

@@ -19,27 +19,17 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
-from _common import interleaved_chunk_times, write  # noqa: E402
-from jaxsusp.scene import Scene  # noqa: E402
+from _common import add_interleaved_arguments, interleaved_rows, write  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--phi", type=float, nargs="+", default=[0.45, 0.53])
-    ap.add_argument("--n", type=int, default=200)
+    add_interleaved_arguments(ap, repeats=15)
     ap.add_argument("--cells", type=int, nargs="+", default=[2, 3, 4])
-    ap.add_argument("--preshear", type=float, default=1.0)
-    ap.add_argument("--chunk", type=float, default=0.02)
-    ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()
-    rows = []
-    for phi in args.phi:
-        scene = Scene(phi=phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0)
-        variants = ["block Jacobi"] + [f"two-level, {c}^3 cells" for c in args.cells]
-        kws = [{}] + [dict(preconditioner="two_level", coarse_cells=c) for c in args.cells]
-        for f, t in zip(variants, interleaved_chunk_times(scene, kws, args.preshear, args.chunk, args.repeats)):
-            rows.append(dict(phi=phi, N=args.n, preconditioner=f, **t))
-            print(rows[-1], flush=True)
+    variants = [("block Jacobi", {})] + [(f"two-level, {c}^3 cells", dict(preconditioner="two_level", coarse_cells=c))
+                                         for c in args.cells]
+    rows = interleaved_rows(args, "preconditioner", variants)
     base = {r["phi"]: r["ms_best"] for r in rows if r["preconditioner"] == "block Jacobi"}
     table = ("| phi | preconditioner | ms/step best | quartile 1 | median | x block Jacobi (best) | steps | iterations | "
              "largest per solve | dense fallbacks | eta |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
