@@ -336,16 +336,17 @@ def far_field_model(
 
         def precondition_near(r):
             r_v, r_s = split(r)
-            jacobi = near_precondition(drag * r_v)
             if precondition_maxiter == 0:
-                z_v, its = jacobi, jnp.zeros((), jnp.int32)
+                z_v, its = near_precondition(drag * r_v), jnp.zeros((), jnp.int32)
             else:
                 inner = _solve.pcg if near_symmetric else _solve.bicgstab
                 z_v, info = inner(near_apply, drag * r_v, near_precondition,
                                   tol=precondition_tol, maxiter=precondition_maxiter, true_residual=False)
                 its = info.iterations
-                # A breakdown of the inner solve must not reach the outer iteration.
-                z_v = jnp.where(jnp.all(jnp.isfinite(z_v)), z_v, jacobi)
+                # A breakdown of the inner solve must not reach the outer iteration: block
+                # Jacobi instead (computed only then).
+                z_v = jax.lax.cond(jnp.all(jnp.isfinite(z_v)), lambda z: z,
+                                   lambda z: near_precondition(drag * r_v), z_v)
             # counts: (near-field PCG iterations, coarse-grid FFT round trips)
             return join(z_v, einstein_scale[:, None, None] * project(r_s)), jnp.stack([its, jnp.zeros_like(its)])
 

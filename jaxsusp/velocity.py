@@ -454,14 +454,14 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             mom_n, mom_t, _ = _cf.contact_stress(geom, effective(cf_, v, g))
             return (mom_n[0, 1] + mom_t[0, 1]) / volume
 
+        symmetric = not (coupled and implicit)  # load-coupled springs make the operator non-symmetric
         if ff is not None:
             x_cart = _nb.to_cartesian(state.u, L, state.offset)
-            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, split_op, precond,
-                                      symmetric=not (coupled and implicit))
+            solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, split_op, precond, symmetric=symmetric)
         else:
             dense = (lambda: hydro.dense(op)) if use_direct else None
             solver = near_field_solver(hydro, nf, split_op, precond, iterative_needed=lub or implicit,
-                                       direct_dense=dense, settings=settings, symmetric=not (coupled and implicit))
+                                       direct_dense=dense, settings=settings, symmetric=symmetric)
         v, s_h, gammadot, sols = solve_flow(
             solver, f_shear + affine, f_c, p, stress_control=stress_control, volume=volume,
             contact_shear=contact_shear if has_contact else None, v_guess=state.v_guess, s_guess=state.s_guess)

@@ -408,7 +408,9 @@ def test_previous_step_stresslets_warm_start_the_solve_without_changing_it():
     iterations. Scenes without the far field carry none."""
     scene = SCENE
     positions, _ = packing.random_packing(scene)
-    sim = simulate.make_simulation(scene)
+    # GMRES at 1e-6, so that two starts must agree to 1e-5 (the default, 10 cg_tol =
+    # 1e-5, leaves velocity differences of that order).
+    sim = simulate.make_simulation(scene, far_field_tol=1e-6)
     state = sim.init(positions / scene.box_length)
     # The first start: isolated-sphere stresslets (20/3) pi a^3 E_hat at unit rate.
     np.testing.assert_allclose(state.s_guess[:, 0, 1], (20.0 / 3.0) * math.pi * sim.radii**3 * 0.5, rtol=1e-12)
