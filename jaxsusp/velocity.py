@@ -113,11 +113,9 @@ class SolveSettings:
     far_field_tol: float | None = None
 
     def __post_init__(self):
-        if self.far_field_tol is not None and not 0.0 < self.far_field_tol < 1.0:
-            raise ValueError(f"SolveSettings: far_field_tol = {self.far_field_tol!r} must lie in (0, 1)")
         if not 0.0 < self.far_field_gmres_tol < 1.0:
-            raise ValueError(f"SolveSettings: the far field's GMRES tolerance {FAR_FIELD_TOL_FACTOR:g} cg_tol = "
-                             f"{self.far_field_gmres_tol!r} must lie in (0, 1): give far_field_tol")
+            raise ValueError(f"SolveSettings: the far field's GMRES tolerance {self.far_field_gmres_tol!r} "
+                             f"(far_field_tol, or {FAR_FIELD_TOL_FACTOR:g} cg_tol) must lie in (0, 1)")
 
     @property
     def far_field_gmres_tol(self) -> float:
