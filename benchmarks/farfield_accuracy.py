@@ -42,6 +42,8 @@ def configurations(new_api: bool):
     rows = [(f"fcm_tol {t:g}", dict(fcm_tol=t)) for t in (1e-2, 1e-3, 1e-4)]
     rows += [(f"fcm_tol {t:g}, window_tol {t:g}", dict(fcm_tol=t, window_tol=t)) for t in (1e-3, 1e-4)]
     rows += [("fcm_tol 0.001, one level", dict(fcm_tol=1e-3, coarse_grid=None))]
+    # The simulation's default since 2026-12-18: GMRES at 10 cg_tol = 1e-5.
+    rows += [("fcm_tol 0.001, GMRES 1e-5 (default)", dict(fcm_tol=1e-3, gmres_tol=1e-5))]
     return rows
 
 
@@ -72,7 +74,9 @@ def measure(label: str):
     ref = build(1e-10, **ref_kw)[0](state, sim.params)
     # Every setting compiled first, then timed in interleaved rounds (best of 5):
     # the machine's drifts then hit all settings alike.
-    built = [(name, *build(1e-6, **kw)) for name, kw in configurations(new_api)]
+    # GMRES at 1e-6 unless a setting names its own tolerance.
+    built = [(name, *build(kw.get("gmres_tol", 1e-6), **{k: v for k, v in kw.items() if k != "gmres_tol"}))
+             for name, kw in configurations(new_api)]
     results = {name: jax.block_until_ready(f(state, sim.params)) for name, f, _ in built}
     best = {name: np.inf for name, _, _ in built}
     for _ in range(5):
@@ -126,6 +130,7 @@ def report():
     for r in other:
         ax.loglog([r["ms"]], [r["err_v"]], "x", label=f"new: {r['name']}")
     ax.axhline(1e-3, color="grey", lw=0.8, ls=":")
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the minor labels overlap
     ax.set_xlabel("ms per coupled solve (N = 200, phi 0.4)")
     ax.set_ylabel("relative error of V")
     ax.legend(fontsize=7)

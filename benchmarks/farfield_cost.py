@@ -15,6 +15,7 @@ tree and --name farfield_cost_before (both tables come from the same machine,
 back to back).
 
 Usage: python benchmarks/farfield_cost.py [--quick] [--n 100 200 1000 3000] [--name NAME]
+       [--strain 0.01] [--repeats 1] [--no-viscosity]
 """
 from __future__ import annotations
 
@@ -66,7 +67,10 @@ def round_trip_ms(sim, state, repeats=20):
     return fine, grid, coarse_ms
 
 
-def measure(scene, strain_warm, strain_run):
+def measure(scene, strain_warm, strain_run, repeats=1):
+    """Wall time per step over strain_run after strain_warm (compile and warm-up
+    excluded); with repeats > 1 the same stretch is rerun from the same state and
+    the fastest run is kept (the same steps each time)."""
     positions, _ = packing.random_packing(scene)
     sim = simulate.make_simulation(scene)
     st0 = sim.init(positions / scene.box_length)
@@ -74,10 +78,12 @@ def measure(scene, strain_warm, strain_run):
     st0, st1, cs = advance_until(sim, st0, sim.params, strain_warm)  # compile + warm-up
     jax.block_until_ready(st1.u)
     t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    _, st2, cs = advance_until(sim, st1, sim.params, strain_warm + strain_run)
-    jax.block_until_ready(st2.u)
-    wall = time.perf_counter() - t0
+    wall = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _, st2, cs = advance_until(sim, st1, sim.params, strain_warm + strain_run)
+        jax.block_until_ready(st2.u)
+        wall = min(wall, time.perf_counter() - t0)
     steps = int(cs.steps)
     ev = sim.evaluate(st2, sim.params)
     trip = round_trip_ms(sim, st2) if scene.far_field else (0.0, "-", 0.0)
@@ -103,13 +109,16 @@ def main():
                     help="particle numbers of the phi = 0.4 cost cases (plus N = 300 at phi = 0.5)")
     ap.add_argument("--name", default="farfield_cost")
     ap.add_argument("--no-viscosity", action="store_true")
+    ap.add_argument("--strain", type=float, default=0.01,
+                    help="strain timed per cost case (0.01: about 5 steps; more steps, less noise)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of that strain per case, the fastest kept")
     args = ap.parse_args()
     base = dict(mu=("constant", 0.5), reduced_shear_rate=1.0, seed=3)
     cost_cases = [(100, 0.3)] if args.quick else [(n, 0.4) for n in args.n] + [(300, 0.5)]
     rows = []
     for n, phi in cost_cases:
         for ff in (False, True):
-            rows.append(measure(Scene(phi, n_particles=n, far_field=ff, **base), 0.004, 0.01))
+            rows.append(measure(Scene(phi, n_particles=n, far_field=ff, **base), 0.004, args.strain, args.repeats))
             print({k: rows[-1][k] for k in ("N", "phi", "far_field", "ms_per_step", "iterations_end",
                                             "fft_round_trips_end", "coarse_round_trips_end")}, flush=True)
     visc = []
@@ -132,6 +141,8 @@ def main():
         sel = [r for r in rows if r["far_field"] == ff and r["phi"] == 0.4]
         if len(sel) >= 2:
             slopes[str(ff)] = float(np.polyfit(np.log([r["N"] for r in sel]), np.log([r["ms_per_step"] for r in sel]), 1)[0])
+    table += ["", f"Each cost case: {args.strain:g} strain timed after 0.004 of warm-up, the fastest of "
+              f"{args.repeats} run(s)."]
     table += ["", "Log-log slope of ms/step against N at phi = 0.4: "
               + ", ".join(f"{'far' if k == 'True' else 'near'} field {v:.2f}" for k, v in slopes.items())]
     table += ["", "| phi | N | strain | far field | eta | eta_hydro | converged |", "|---|---|---|---|---|---|---|"]

@@ -83,9 +83,10 @@ Stress: S_h = S_FCM (the rigidity stresslets of (*), isolated-sphere Einstein
 stresslet included) + the correction's pair stresslets -R_SU^corr V +
 gammadot R_SE^corr : E_hat; contact stresslets are added by the caller.
 
-Cost per solve: 1 (right-hand side) + GMRES iterations + restarts (+ 1 with
-true_residual) FFT round trips, reported in CoupledInfo.fft_round_trips, plus
-coarse_iterations coarse round trips per GMRES iteration
+Cost per solve: GMRES iterations + restarts FFT round trips (the first is the
+initial residual rhs - A x0; + 1 with true_residual, + 1 for |rhs| without a
+coarse level), reported in CoupledInfo.fft_round_trips, plus coarse_iterations
+coarse round trips per GMRES iteration and one for |rhs|
 (CoupledInfo.coarse_round_trips).
 """
 from __future__ import annotations
@@ -363,10 +364,22 @@ def far_field_model(
                 z, its, _, inner, _ = fgmres(matvec_c, r, precondition_near, None, 0.0, coarse_iterations, 1)
                 return z, inner.at[1].add(its)
 
-        w_b, e_b = mobility(forcing, jnp.zeros((n, 3, 3), forcing.dtype))
-        rhs = join(w_b, project(e_inf[None] + e_b))
         v0 = jnp.zeros((n, 6), forcing.dtype) if v_guess is None else v_guess
-        x0 = join(v0, gammadot * einstein if s_guess is None else s_guess)
+        s0 = gammadot * einstein if s_guess is None else s_guess
+        x0 = join(v0, s0)
+        # r0 = rhs - A x0 in one round trip: the mobility is linear, so
+        # M b + M (-R_corr v0, S0) = M (b - R_corr v0, S0).
+        w0, e0 = mobility(forcing - correction(v0), project(s0))
+        r0 = join(w0 - v0, project(e_inf[None]) + e0)
+        # |rhs| only scales the tolerance and the reported residual: on the coarse
+        # grid it costs a coarse round trip instead of a fine one; the two grids'
+        # |rhs| agree to 4 % at N = 60 and 1 % at N >= 200 (tests/test_farfield.py).
+        zeros_s = jnp.zeros((n, 3, 3), forcing.dtype)
+        if coarse is None:
+            w_b, e_b = mobility(forcing, zeros_s)
+        else:
+            w_b, e_b = mobility(forcing, zeros_s, coarse, windows_c)
+        rhs_norm = jax.lax.stop_gradient(_norm(join(w_b, project(e_inf[None]) + e_b)))
         # x = x0 + A^-1 (rhs - A x0), differentiated implicitly (custom_linear_solve:
         # dx = A^-1 (d rhs - dA x)), not through the iterations, whose tangent
         # overflows where the inner BiCGStab nears a breakdown (d eta / d ln Lc
@@ -375,8 +388,7 @@ def far_field_model(
         # relative target is a constant of the solve, capped at TANGENT_RTOL so
         # that a derivative's solve (the same target relative to its own
         # right-hand side) stays accurate after a very good warm start.
-        r0 = rhs - matvec(x0)
-        rhs_norm, r0_norm = _norm(rhs), _norm(r0)
+        r0_norm = _norm(r0)
         rel = jax.lax.stop_gradient(jnp.minimum(gmres_tol * rhs_norm / jnp.where(r0_norm > 0, r0_norm, 1.0),
                                                 TANGENT_RTOL))
 
@@ -386,13 +398,13 @@ def far_field_model(
 
         dx, (its, cycles, inner, estimate) = jax.lax.custom_linear_solve(matvec, r0, correction_solve, has_aux=True)
         x = x0 + dx
-        left = _norm(rhs - matvec(x)) if true_residual else estimate
+        left = _norm(r0 - matvec(dx)) if true_residual else estimate  # rhs - A x = r0 - A dx
         res = jnp.where(rhs_norm > 0, left / jnp.where(rhs_norm > 0, rhs_norm, 1.0), 0.0)
         v, s = split(x)
         info = CoupledInfo(iterations=its, restarts=cycles, residual=res, converged=res <= 10 * gmres_tol,
-                           fft_round_trips=its + cycles + 1 + int(true_residual),
+                           fft_round_trips=its + cycles + int(coarse is None) + int(true_residual),
                            preconditioner_iterations=inner[0],
-                           coarse_round_trips=inner[1])
+                           coarse_round_trips=inner[1] + int(coarse is not None))
         return CoupledSolution(v, project(s), info)
 
     near_field = correction = None

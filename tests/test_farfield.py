@@ -20,6 +20,7 @@ import pytest
 from jaxsusp import farfield, fcm, fcm_pair, hydrodynamics, lubrication, neighbours, packing, simulate
 from jaxsusp import solve as _solve
 from jaxsusp.scene import Scene
+from jaxsusp.hydrodynamics import E_HAT
 
 PAIR_BOX = 10.0
 PAIR_DIR = np.array([0.6, 0.48, 0.64]) / np.linalg.norm([0.6, 0.48, 0.64])
@@ -251,8 +252,10 @@ def test_coupled_solve_balances_forces_and_matches_fcm_mobility(rate_run):
     R_corr V fed to fcm.mobility (its own stresslet CG) returns V and S."""
     sim, state, ev = rate_run
     assert bool(ev.info["converged"]) and float(ev.info["balance"]) < 1e-5
-    # One GMRES cycle: the right-hand side, the initial residual and one trip per iteration.
-    assert int(ev.info["fft_round_trips"]) == int(ev.info["iterations"]) + 2
+    # One GMRES cycle: the initial residual (the right-hand side's norm comes from
+    # the coarse grid where there is one) and one trip per iteration.
+    one_level = farfield.far_field_model(sim.radii, sim.box_length, lubrication=False).coarse is None
+    assert int(ev.info["fft_round_trips"]) == int(ev.info["iterations"]) + 1 + int(one_level)
     L = sim.box_length
     radii = jnp.asarray(sim.radii)
     x = neighbours.to_cartesian(state.u, L, state.offset)
@@ -392,6 +395,38 @@ def test_gmres_residual_estimate_equals_the_recomputed_residual():
         (estimate, trips), (recomputed, trips_true) = res
         assert 0 < recomputed <= tol and trips_true == trips + 1
         assert estimate == pytest.approx(recomputed, rel=1e-3)
+
+
+def test_coarse_grid_norm_of_the_right_hand_side_matches_the_fine_one():
+    """The coupled solve scales its tolerance and residual by |rhs| = |(M_VF b,
+    E_inf - M_SF b)| computed on the coarse grid (a coarse round trip instead of a
+    fine one): it agrees with the fine grid's to 4 % for random and pair forcings
+    from 0.1 to 100 times the unit shear's (measured: 3.3 % at N = 60, phi 0.45,
+    the smallest two-level box; 1 % at N = 200 and 1000)."""
+    scene = Scene(0.45, n_particles=60, mu=("constant", 1.0), reduced_shear_rate=1.0, far_field=True, seed=2)
+    positions, _ = packing.random_packing(scene)
+    radii = scene.radii()
+    model = farfield.far_field_model(radii, scene.box_length, lubrication=False)
+    assert model.coarse is not None
+    x, a, n = jnp.asarray(positions), jnp.asarray(radii), radii.size
+
+    def rhs_norm(solver, b):
+        u, om, e = solver.apply(x, a, b[:, :3], b[:, 3:], jnp.zeros((n, 3, 3)), 0.1)
+        e = 0.5 * (e + jnp.swapaxes(e, 1, 2))
+        e = e - jnp.trace(e, axis1=1, axis2=2)[:, None, None] * jnp.eye(3) / 3
+        return float(jnp.sqrt(jnp.sum(u**2) + jnp.sum(om**2) + jnp.sum((E_HAT[None] + e) ** 2)))
+
+    rng = np.random.default_rng(1)
+    forcings = [rng.normal(size=(n, 6)) * scale for scale in (0.1, 1.0, 10.0, 100.0)]
+    i = rng.integers(0, n, 3 * n)
+    j = (i + 1 + rng.integers(0, n - 1, 3 * n)) % n
+    f = rng.normal(size=(3 * n, 3)) * 50
+    pair = np.zeros((n, 6))
+    np.add.at(pair[:, :3], i, f)
+    np.add.at(pair[:, :3], j, -f)
+    ratios = [rhs_norm(model.coarse, jnp.asarray(b)) / rhs_norm(model.fcm, jnp.asarray(b)) for b in forcings + [pair]]
+    assert max(abs(r - 1.0) for r in ratios) < 0.04
+    assert max(abs(r - 1.0) for r in ratios) > 1e-4  # the grids differ: not the same computation twice
 
 
 def test_bad_input_raises():
