@@ -14,7 +14,7 @@ States: --states "N,phi,strain" triples; constant mu 0.5, Gamma 1, from a
 random packing sheared that strain with the far field (the default: a
 contact-free N = 200, phi 0.4 state and a contact-rich N = 300, phi 0.5 one).
 
-Usage: python benchmarks/farfield_settings.py [--rounds 10] [--states 200,0.4,0.004 300,0.5,0.1]
+Usage: python benchmarks/farfield_settings.py [--rounds 10] [--states 200,0.4,0.004 300,0.5,0.1] [--tag TAG]
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from _common import best_in_turns, compiled_evaluate, write  # noqa: E402
+from _common import add_tag_argument, best_in_turns, compiled_evaluate, tagged, write  # noqa: E402
 from jaxsusp import farfield, packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
 
@@ -58,6 +58,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--states", nargs="+", default=["200,0.4,0.004", "300,0.5,0.1"])
+    add_tag_argument(ap)
     args = ap.parse_args()
     rows, table = [], []
     for spec in args.states:
@@ -88,7 +89,7 @@ def main():
         table.append("")
     table.append("The near-field row solves the near-field model at the same state (its |dV| is the far field's "
                  "share of the velocities, not an error).")
-    write("farfield_settings", {"rows": rows}, "\n".join(table))
+    write(tagged("farfield_settings", args.tag), {"rows": rows}, "\n".join(table))
 
 
 if __name__ == "__main__":
