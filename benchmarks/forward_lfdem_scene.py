@@ -16,7 +16,11 @@ step's options (the default before 2026-12-18; results/forward_lfdem_scene_rules
 GMRES instead of BiCGStab (results/..._solver_gmres.*). --tag TAG appends _TAG to the name (runs of other code, e.g.
 PYTHONPATH=<worktree of an older commit>, side by side).
 
-Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01 | --rules] [--solver gmres] [--tag before]
+--preconditioner two_level [--coarse-cells C] uses jaxsusp.two_level for the
+near-field solve.
+
+Usage: python benchmarks/forward_lfdem_scene.py [--strain 2] [--n 200] [--step-tol 0.01 | --rules] [--solver gmres]
+       [--preconditioner two_level --coarse-cells 3] [--tag before]
 """
 import argparse
 import time
@@ -45,6 +49,9 @@ def main():
     ap.add_argument("--solver", default=None, choices=["bicgstab", "gmres"],
                     help="the solver of the consistent step's non-symmetric system (make_simulation's "
                          "nonsymmetric_solver; default bicgstab); results/..._solver_S.*")
+    ap.add_argument("--preconditioner", default=None, choices=["block_jacobi", "two_level"],
+                    help="the near-field preconditioner (make_simulation's; default block Jacobi)")
+    ap.add_argument("--coarse-cells", type=int, default=None, help="cells per side of two_level")
     ap.add_argument("--rules", action="store_true",
                     help="the step rules without the consistent step (step_tol 'rules', load_coupling and "
                          "lubrication_midpoint off)")
@@ -60,6 +67,10 @@ def main():
         kw = {} if args.step_tol is None else dict(step_tol=args.step_tol)
     if args.solver is not None:
         kw["nonsymmetric_solver"] = args.solver
+    if args.preconditioner is not None:
+        kw["preconditioner"] = args.preconditioner
+    if args.coarse_cells is not None:
+        kw["coarse_cells"] = args.coarse_cells
     sim = make_simulation(scene, **kw)
     st = sim.init(x / scene.box_length)
     # Compile on a tiny chunk (a first call of the same jitted function).
@@ -97,6 +108,8 @@ def main():
         "step_tol": args.step_tol,
         "rules": args.rules,
         "nonsymmetric_solver": args.solver or "bicgstab",
+        "preconditioner": args.preconditioner or "block_jacobi",
+        "coarse_cells": args.coarse_cells,
         "compile_s": t_compile,
         "wall_s": wall,
         "wall_including_compile_s": wall + t_compile,
