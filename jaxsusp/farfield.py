@@ -281,9 +281,7 @@ def far_field_model(
     einstein_scale = (20.0 / 3.0) * math.pi * a**3
     einstein = einstein_scale[:, None, None] * E_HAT
 
-    def project(s):
-        sym = 0.5 * (s + jnp.swapaxes(s, -1, -2))
-        return sym - jnp.trace(sym, axis1=-2, axis2=-1)[..., None, None] * jnp.eye(3) / 3.0
+    project = _fcm._traceless_symmetric
 
     def split(x):
         return x[: 6 * n].reshape(n, 6), x[6 * n:].reshape(n, 3, 3)
@@ -369,8 +367,9 @@ def far_field_model(
         x0 = join(v0, s0)
         # r0 = rhs - A x0 in one round trip: the mobility is linear, so
         # M b + M (-R_corr v0, S0) = M (b - R_corr v0, S0).
+        e_inf_s = project(e_inf[None])
         w0, e0 = mobility(forcing - correction(v0), project(s0))
-        r0 = join(w0 - v0, project(e_inf[None]) + e0)
+        r0 = join(w0 - v0, e_inf_s + e0)
         # |rhs| only scales the tolerance and the reported residual: on the coarse
         # grid it costs a coarse round trip instead of a fine one; the two grids'
         # |rhs| agree to 4 % at N = 60 and 1 % at N >= 200 (tests/test_farfield.py).
@@ -379,7 +378,7 @@ def far_field_model(
             w_b, e_b = mobility(forcing, zeros_s)
         else:
             w_b, e_b = mobility(forcing, zeros_s, coarse, windows_c)
-        rhs_norm = jax.lax.stop_gradient(_norm(join(w_b, project(e_inf[None]) + e_b)))
+        rhs_norm = jax.lax.stop_gradient(_norm(join(w_b, e_inf_s + e_b)))
         # x = x0 + A^-1 (rhs - A x0), differentiated implicitly (custom_linear_solve:
         # dx = A^-1 (d rhs - dA x)), not through the iterations, whose tangent
         # overflows where the inner BiCGStab nears a breakdown (d eta / d ln Lc

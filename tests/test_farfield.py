@@ -412,8 +412,7 @@ def test_coarse_grid_norm_of_the_right_hand_side_matches_the_fine_one():
 
     def rhs_norm(solver, b):
         u, om, e = solver.apply(x, a, b[:, :3], b[:, 3:], jnp.zeros((n, 3, 3)), 0.1)
-        e = 0.5 * (e + jnp.swapaxes(e, 1, 2))
-        e = e - jnp.trace(e, axis1=1, axis2=2)[:, None, None] * jnp.eye(3) / 3
+        e = fcm._traceless_symmetric(e)
         return float(jnp.sqrt(jnp.sum(u**2) + jnp.sum(om**2) + jnp.sum((E_HAT[None] + e) ** 2)))
 
     rng = np.random.default_rng(1)
