@@ -3,7 +3,8 @@
 N = 200 (--n), phi = 0.45, constant mu = 1, Gamma = 1. Each piece of the step
 is jitted alone and timed at the same state (best of 20): the geometry of all
 listed pairs, packing the pairs in range, the lubrication blocks, the contact
-forces, the spring blocks, the block-Jacobi preconditioner, one
+forces, the spring blocks (factored), the split operator the solver multiplies
+by (its blocks and diagonal), the block-Jacobi preconditioner, one
 matrix-vector product, the stresslets, the implicit step bound, the whole
 evaluation and a whole step of advance. What is not CG iterations is the
 fixed cost of a step. Writes results/step_cost_breakdown.{json,md}.
@@ -58,17 +59,20 @@ def main():
     k = _cf.contact_stiffness(geom, cf, p)
     nf = hydro.assemble(geom)
     dt = float(control.implicit_step(st, p, geom_all))
-    op = nf._replace(fu=nf.fu + dt * _cf.stiffness_pair_blocks(geom, k))
+    springs = _cf.stiffness_blocks(geom, k).scaled(dt)
+    split = hydro.split(nf, springs=springs)
     rows = [
         ("geometry of all listed pairs", best_ms(geometry, st)),
         ("pairs in range (packing)", best_ms(lambda g: _nb.pairs_in_range(g, k_slots), geom_all)),
         ("lubrication blocks (assemble)", best_ms(hydro.assemble, geom)),
         ("contact forces", best_ms(lambda g, yy: _cf.contact_forces(g, yy, p), geom, y)),
-        ("spring blocks", best_ms(_cf.stiffness_pair_blocks, geom, k)),
+        ("spring blocks (factored, contact_forces.stiffness_blocks)", best_ms(lambda g: _cf.stiffness_blocks(g, k).h, geom)),
+        ("split operator (lubrication + springs, diagonal blocks)",
+         best_ms(lambda f, s_: hydro.split(f, springs=s_).upper_t, nf, springs)),
         ("block-Jacobi preconditioner (build + apply)",
-         best_ms(lambda o: _solve.block_jacobi(hydro.diagonal_blocks(o))(jnp.ones((n, 6))), op)),
-        ("one matrix-vector product", best_ms(lambda o, v: jax.lax.fori_loop(0, 10, lambda i, w: hydro.apply(o, w) * 1e-2, v),
-                                              op, st.v_guess) / 10),
+         best_ms(lambda d: _solve.block_jacobi(d)(jnp.ones((n, 6))), split.diag)),
+        ("one matrix-vector product", best_ms(lambda o, v: jax.lax.fori_loop(0, 10, lambda i, w: hydro.apply_split(o, w) * 1e-2, v),
+                                              split, st.v_guess) / 10),
         ("stresslets", best_ms(lambda f, v: hydro.stresslets(f, v, 1.0), nf, st.v_guess)),
         ("implicit step bound", best_ms(lambda s, g: control.implicit_step(s, p, g), st, geom_all)),
         ("evaluation of the implicit step (all of the above + CG)",
@@ -83,7 +87,7 @@ def main():
     per_step = 1e3 * (time.perf_counter() - t0) / int(cs.steps)
     rows.append((f"one step of advance (mean over {int(cs.steps)} steps, "
                  f"{int(cs.total_iterations) / int(cs.steps):.0f} CG iterations each)", per_step))
-    matvec = rows[6][1]
+    matvec = rows[7][1]
     fixed = rows[-2][1] - iters * matvec
     table = (f"N = {n}, after {args.strain} strain; {int(jnp.sum(geom.mask))} of {k_slots} packed slots in range, "
              f"{st.y.shape[0]} listed slots; this state's solve: {iters} CG iterations.\n\n"

@@ -25,7 +25,8 @@ from . import contact as _law
 from .hydrodynamics import OMEGA_HAT
 
 __all__ = ["ContactForces", "contact_forces", "project_onto_law", "friction_coefficient", "pair_mobilities",
-           "squeeze_resistance", "particle_forces", "contact_velocity", "contact_stress"]
+           "squeeze_resistance", "particle_forces", "contact_velocity", "contact_stress", "SpringBlocks",
+           "stiffness_blocks", "stiffness_pair_blocks"]
 
 
 class ContactForces(NamedTuple):
@@ -281,38 +282,86 @@ def pair_to_particles(geom, f_i, n_particles: int):
     return out.at[geom.j].add(jnp.concatenate([-f_i, t_j], 1))
 
 
-def stiffness_pair_blocks(geom, k: ContactStiffness, friction: bool = True):
-    """Pair blocks of J^T k J on (V_i, V_j), (P, 12, 12): the implicit step's spring
-    term as a resistance (symmetric positive semi-definite; with the load
-    coupling, ContactStiffness.c, a non-symmetric column J_n^T is added), so that
-    it joins the lubrication blocks in one matrix-vector product.
+class SpringBlocks(NamedTuple):
+    """The implicit step's spring term J^T k J in factored form (P pairs).
+
+    Every row of the contact Jacobians and of the load coupling's generalised
+    force has the form [X, a_i Y, -X, a_j Y] = (h S_i, h S_j) for a 6-vector
+    h = (X, Y): J_n = [n, 0, -n, 0] (h = (n, 0)), J_t = P_t [I, -a_i [n]x, -I,
+    -a_j [n]x] (rows of (P_t, -[n]x)), s . J_t (h = (s, -s x n)) and
+    [c, a_i n x c, -c, a_j n x c] (h = (c, n x c)), with
+    S_i = diag(1, 1, 1, a_i, a_i, a_i) and S_j = diag(-1, -1, -1, a_j, a_j, a_j).
+    So the (P, 12, 12) pair block is [[S_i H S_i, S_i H S_j], [S_j H S_i, S_j H S_j]]
+    for one (P, 6, 6) H: a quarter of the numbers, and each 6 x 6 block of the
+    solver's split operator is H with its rows and columns scaled, with no
+    12 x 12 product (jaxsusp.hydrodynamics' split; the 12 x 12 product of the
+    unfactored form was the largest fixed cost of a step at N = 3000).
+
+    i, j: (P,) particle indices; h: (P, 6, 6) H; scale_i, scale_j: (P, 6) the
+    diagonals of S_i and S_j.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    h: jax.Array
+    scale_i: jax.Array
+    scale_j: jax.Array
+
+    def block(self, row: str, col: str):
+        """(P, 6, 6) S_row H S_col, row and col "i" or "j": the pair's (row, col) block."""
+        s = {"i": self.scale_i, "j": self.scale_j}
+        return s[row][:, :, None] * self.h * s[col][:, None, :]
+
+    def scaled(self, factor):
+        """The blocks times a scalar (dt: stiffness -> resistance over the step)."""
+        return self._replace(h=factor * self.h)
+
+    def full(self):
+        """(P, 12, 12) blocks on (V_i, V_j): stiffness_pair_blocks."""
+        return jnp.concatenate([jnp.concatenate([self.block("i", "i"), self.block("i", "j")], -1),
+                                jnp.concatenate([self.block("j", "i"), self.block("j", "j")], -1)], -2)
+
+
+def stiffness_blocks(geom, k: ContactStiffness, friction: bool = True) -> SpringBlocks:
+    """J^T k J of every pair in factored form (SpringBlocks): the implicit step's
+    spring term as a resistance on (V_i, V_j), symmetric positive semi-definite;
+    with the load coupling (ContactStiffness.c) a non-symmetric term -g J_n is
+    added, g = [c, a_i n x c, -c, a_j n x c] the coupling's generalised force.
 
     J_n = [n, 0, -n, 0] (d delta/dt); J_t = P_t [I, -a_i [n]x, -I, -a_j [n]x]
     (tangential velocity of the contact points, contact_velocity); the
     tangential stiffness is kt I for sticking and ks (I - s s) for sliding
     contacts (contact_stiffness). ``friction`` False (trace time): the normal
-    springs only.
+    springs only. In H's coordinates (X, Y): J_n -> (n, 0), and the rows of
+    J_t -> the rows of T = (P_t, -[n]x).
     """
     n = geom.n
-    z = jnp.zeros_like(n)
-    jn = jnp.concatenate([n, z, -n, z], axis=1)  # (P, 12)
-    normal = k.kn[:, None, None] * jn[:, :, None] * jn[:, None, :]
-    if not friction:
-        return normal
-    eye = jnp.eye(3)
-    p_t = eye - n[:, :, None] * n[:, None, :]
-    # [n]x with [n]x w = n x w.
-    nx = jnp.swapaxes(jnp.cross(n[:, None, :], eye[None, :, :]), 1, 2)
-    rot_i = -geom.a_i[:, None, None] * nx
-    rot_j = -geom.a_j[:, None, None] * nx
-    jt = jnp.concatenate([p_t, rot_i, -p_t, rot_j], axis=2)  # (P, 3, 12)
-    tt = jnp.einsum("pka,pkb->pab", jt, jt)
-    # s . J_t, slip along the spring: s . [n]x w = w . (s x n), and P_t s = s.
-    sxn = jnp.cross(k.s, n)
-    sj = jnp.concatenate([k.s, -geom.a_i[:, None] * sxn, -k.s, -geom.a_j[:, None] * sxn], axis=1)
-    tangential = (k.kt + k.ks)[:, None, None] * tt - k.ks[:, None, None] * sj[:, :, None] * sj[:, None, :]
-    # The load coupling: the force c (J_n V) at the contact point, generalised as
-    # [c, a_i n x c, -c, a_j n x c] (pair_to_particles), enters with a minus sign.
-    nxc = jnp.cross(n, k.c)
-    gc = jnp.concatenate([k.c, geom.a_i[:, None] * nxc, -k.c, geom.a_j[:, None] * nxc], axis=1)
-    return normal + tangential - gc[:, :, None] * jn[:, None, :]
+    zero = jnp.zeros_like(n)
+    hn = jnp.concatenate([n, zero], -1)
+
+    def outer(u, v):
+        return u[:, :, None] * v[:, None, :]
+
+    # Sums of outer products of 6-vectors: one elementwise pass, no 6 x 6 concatenation.
+    h = k.kn[:, None, None] * outer(hn, hn)
+    if friction:
+        # The rows of T = (P_t, -[n]x): e_m - n_m n and -(e_m x n) = n x e_m.
+        eye = jnp.eye(3, dtype=n.dtype)
+        for m in range(3):
+            t = jnp.concatenate([eye[m] - n[:, m:m + 1] * n, jnp.cross(n, eye[m])], -1)
+            h = h + (k.kt + k.ks)[:, None, None] * outer(t, t)
+        # s . J_t, slip along the spring: s . [n]x w = w . (s x n), and P_t s = s.
+        hs = jnp.concatenate([k.s, -jnp.cross(k.s, n)], -1)
+        # The load coupling: the force c (J_n V) at the contact point enters with a minus sign.
+        hc = jnp.concatenate([k.c, jnp.cross(n, k.c)], -1)
+        h = h - k.ks[:, None, None] * outer(hs, hs) - outer(hc, hn)
+    one = jnp.ones_like(geom.a_i)[:, None]
+    scale_i = jnp.concatenate([jnp.broadcast_to(one, (one.shape[0], 3)), jnp.repeat(geom.a_i[:, None], 3, 1)], 1)
+    scale_j = jnp.concatenate([-jnp.broadcast_to(one, (one.shape[0], 3)), jnp.repeat(geom.a_j[:, None], 3, 1)], 1)
+    return SpringBlocks(geom.i, geom.j, h, scale_i, scale_j)
+
+
+def stiffness_pair_blocks(geom, k: ContactStiffness, friction: bool = True):
+    """Pair blocks of J^T k J on (V_i, V_j), (P, 12, 12): stiffness_blocks unfolded
+    (the form a dense matrix or a cluster's block is assembled from)."""
+    return stiffness_blocks(geom, k, friction).full()

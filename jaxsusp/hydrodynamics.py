@@ -60,18 +60,37 @@ class SplitOperator(NamedTuple):
 
     diag: (N, 6, 6) each particle's own block (drag plus every pair's self
       blocks, the block-Jacobi blocks); i, j: (P,) pair particle indices (None
-      without pairs); upper: (P, 6, 6) the (i, j) block; lower: (P, 6, 6) the
-      (j, i) block. A product is then one (N, 6, 6) and two (P, 6, 6) batched
-      products: half the arithmetic of the pairs' (P, 12, 12) blocks, whose
-      self blocks are summed into ``diag`` once per solve (measured: 0.86-0.97x
-      the pair form's solve time, benchmarks/split_operator.py).
+      without pairs); upper_t: (6, 6, P) the (i, j) blocks, pairs last;
+      lower_t: (6, 6, P) the (j, i) blocks (``upper`` and ``lower`` give them
+      as (P, 6, 6)). A product is then one (N, 6, 6) batched product and two
+      pair products: half the arithmetic of the pairs' (P, 12, 12) blocks,
+      whose self blocks are summed into ``diag`` once per solve (measured:
+      0.86-0.97x the pair form's solve time, benchmarks/split_operator.py).
+      With the pairs last, the pair products are six multiply-adds that
+      vectorise over the pairs (0.72-0.8x the batched (P, 6, 6) product, at
+      N = 200 and 3000; docs/numerics.md "The velocity solve").
     """
 
     diag: jax.Array
     i: jax.Array | None
     j: jax.Array | None
-    upper: jax.Array | None
-    lower: jax.Array | None
+    upper_t: jax.Array | None
+    lower_t: jax.Array | None
+
+    @property
+    def upper(self):
+        """(P, 6, 6) the (i, j) blocks."""
+        return None if self.upper_t is None else jnp.moveaxis(self.upper_t, -1, 0)
+
+    @property
+    def lower(self):
+        """(P, 6, 6) the (j, i) blocks."""
+        return None if self.lower_t is None else jnp.moveaxis(self.lower_t, -1, 0)
+
+
+def _pairs_last(blocks):
+    """(P, 6, 6) -> (6, 6, P)."""
+    return jnp.moveaxis(blocks, 0, -1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,8 +127,10 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         assemble(geom) -> NearField | None
         apply(nf, V) -> R_FU V, (N, 6)
         diagonal_blocks(nf) -> (N, 6, 6) blocks for the preconditioner
-        split(nf, diag=None) -> SplitOperator (diag: diagonal_blocks(nf), if
-          the caller has it)
+        split(nf, diag=None, springs=None) -> SplitOperator (diag:
+          diagonal_blocks(nf), if the caller has it); springs: None or
+          jaxsusp.contact_forces.SpringBlocks on the same pairs as nf (nf may
+          then be None), added block by block
         apply_split(op, V) -> R_FU V from a SplitOperator (the same product
           as apply, cheaper when repeated)
         dense(nf) -> (6N, 6N) R_FU (direct solves of small systems)
@@ -165,18 +186,33 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
             return diag
         return diag.at[nf.i].add(nf.fu[:, :6, :6]).at[nf.j].add(nf.fu[:, 6:, 6:])
 
-    def split(nf, diag=None):
-        diag = diagonal_blocks(nf) if diag is None else diag
-        if nf is None:
-            return SplitOperator(diag, None, None, None, None)
-        return SplitOperator(diag, nf.i, nf.j, nf.fu[:, :6, 6:], nf.fu[:, 6:, :6])
+    def split(nf, diag=None, springs=None):
+        if springs is None:
+            diag = diagonal_blocks(nf) if diag is None else diag
+            if nf is None:
+                return SplitOperator(diag, None, None, None, None)
+            return SplitOperator(diag, nf.i, nf.j, _pairs_last(nf.fu[:, :6, 6:]), _pairs_last(nf.fu[:, 6:, :6]))
+        if diag is not None:
+            raise ValueError("split: diag is computed here when springs are given")
+        # The four 6 x 6 blocks of every pair in one pass, (P, 2, 2, 6, 6): the
+        # factored springs' H scaled by rows and columns plus the lubrication's
+        # blocks, never the (P, 12, 12) sum.
+        scale = jnp.stack([springs.scale_i, springs.scale_j], 1)                 # (P, 2, 6)
+        blocks = scale[:, :, None, :, None] * springs.h[:, None, None] * scale[:, None, :, None, :]
+        if nf is not None:
+            p = nf.fu.shape[0]
+            blocks = blocks + jnp.swapaxes(nf.fu.reshape(p, 2, 6, 2, 6), 2, 3)
+        diag = jax.vmap(jnp.diag)(drag).at[springs.i].add(blocks[:, 0, 0]).at[springs.j].add(blocks[:, 1, 1])
+        return SplitOperator(diag, springs.i, springs.j, _pairs_last(blocks[:, 0, 1]), _pairs_last(blocks[:, 1, 0]))
 
     def apply_split(op, V):
         out = jnp.einsum("nab,nb->na", op.diag, V)
         if op.i is None:
             return out
-        return (out.at[op.i].add(jnp.einsum("pab,pb->pa", op.upper, V[op.j]))
-                .at[op.j].add(jnp.einsum("pab,pb->pa", op.lower, V[op.i])))
+        v_j, v_i = V[op.j].T, V[op.i].T                                    # (6, P)
+        y_i = sum(op.upper_t[:, b] * v_j[b] for b in range(6))
+        y_j = sum(op.lower_t[:, b] * v_i[b] for b in range(6))
+        return out.at[op.i].add(y_i.T).at[op.j].add(y_j.T)
 
     def dense(nf):
         """R_FU as a dense (6N, 6N) matrix (direct solves of small systems)."""

@@ -116,11 +116,6 @@ class SolveSettings:
         if not 0.0 < self.far_field_gmres_tol < 1.0:
             raise ValueError(f"SolveSettings: the far field's GMRES tolerance {self.far_field_gmres_tol!r} "
                              f"(far_field_tol, or {FAR_FIELD_TOL_FACTOR:g} cg_tol) must lie in (0, 1)")
-
-    @property
-    def far_field_gmres_tol(self) -> float:
-        """The far field's GMRES relative residual: far_field_tol, or FAR_FIELD_TOL_FACTOR cg_tol."""
-        return FAR_FIELD_TOL_FACTOR * self.cg_tol if self.far_field_tol is None else self.far_field_tol
         if self.preconditioner not in ("block_jacobi", "cluster", "two_level"):
             raise ValueError(f"SolveSettings: preconditioner = {self.preconditioner!r} is not one of "
                              "'block_jacobi', 'cluster', 'two_level'")
@@ -131,6 +126,11 @@ class SolveSettings:
                              "'bicgstab', 'gmres'")
         if not (isinstance(self.cluster_rounds, int) and 1 <= self.cluster_rounds <= 4):
             raise ValueError(f"SolveSettings: cluster_rounds = {self.cluster_rounds!r} must be an integer in 1..4")
+
+    @property
+    def far_field_gmres_tol(self) -> float:
+        """The far field's GMRES relative residual: far_field_tol, or FAR_FIELD_TOL_FACTOR cg_tol."""
+        return FAR_FIELD_TOL_FACTOR * self.cg_tol if self.far_field_tol is None else self.far_field_tol
 
 
 class FlowSolution(NamedTuple):
@@ -344,21 +344,29 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         nf = hydro.assemble(geom_h)
         if implicit:
             k = _cf.contact_stiffness(geom, cf, p, friction=has_friction, load_coupling=coupled)
-            # Springs and lubrication in one set of pair blocks: one product per CG iteration.
-            springs = dt * _cf.stiffness_pair_blocks(geom, k, friction=has_friction)
-            op = (_hyd.NearField(geom.i, geom.j, springs, None, None, None, None) if nf is None
-                  else nf._replace(fu=nf.fu + springs))
+            # Springs and lubrication in one set of pair blocks: one product per
+            # iteration; the springs in factored form, added block by block.
+            springs = _cf.stiffness_blocks(geom, k, friction=has_friction).scaled(dt)
             # The affine shear compresses and shears the springs too (per unit rate).
             affine = dt * _cf.pair_to_particles(geom, _cf.spring_force_rate(geom, k, jnp.zeros((n, 6)), 1.0), n)
         else:
-            k = None
-            op = nf
+            k = springs = None
             affine = jnp.zeros((n, 6))
-        diag = hydro.diagonal_blocks(op)
-        split_op = hydro.split(op, diag)
-        if settings.preconditioner == "cluster" and ff is None and op is not None:
-            precond = _clusters.cluster_block_jacobi(diag, op.i, op.j, op.fu, rounds=settings.cluster_rounds)
-        elif settings.preconditioner == "two_level" and ff is None and op is not None:
+        split_op = hydro.split(nf, springs=springs)
+        diag = split_op.diag
+        has_pairs = split_op.i is not None
+
+        def unfolded():
+            """The operator's pairs as (P, 12, 12) blocks (dense matrix, cluster blocks)."""
+            if springs is None:
+                return nf
+            full = springs.full()
+            return (_hyd.NearField(geom.i, geom.j, full, None, None, None, None) if nf is None
+                    else nf._replace(fu=nf.fu + full))
+
+        if settings.preconditioner == "cluster" and ff is None and has_pairs:
+            precond = _clusters.cluster_block_jacobi(diag, geom.i, geom.j, unfolded().fu, rounds=settings.cluster_rounds)
+        elif settings.preconditioner == "two_level" and ff is None and has_pairs:
             space = _two_level.rigid_cells(state.u, _nb.box_matrix(L, state.offset), settings.coarse_cells)
             precond = _two_level.two_level_preconditioner(split_op, _solve.block_jacobi(diag), space)
         else:
@@ -457,7 +465,7 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
             x_cart = _nb.to_cartesian(state.u, L, state.offset)
             solver = far_field_solver(ff, hydro, nf, x_cart, state.offset, split_op, precond, symmetric=symmetric)
         else:
-            dense = (lambda: hydro.dense(op)) if use_direct else None
+            dense = (lambda: hydro.dense(unfolded())) if use_direct else None
             solver = near_field_solver(hydro, nf, split_op, precond, iterative_needed=lub or implicit,
                                        direct_dense=dense, settings=settings, symmetric=symmetric)
         v, s_h, gammadot, sols = solve_flow(

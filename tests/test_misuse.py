@@ -4,6 +4,7 @@ file has one writer at a time (benchmarks/results/misuse_runs.md lists every cas
 before and after)."""
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -280,6 +281,22 @@ def test_stress_control_is_not_flagged():
 def test_runner_caps_steps_per_chunk(scene):
     assert _runner._chunk_step_cap(scene, 0.01) == 5000
     assert _runner._chunk_step_cap(scene.replace(integrator="euler", dt=1e-4), 0.01) is None
+
+
+@pytest.mark.parametrize("option, value, text", [
+    ("preconditioner", "twolevel", "preconditioner = 'twolevel' is not one of"),
+    ("coarse_cells", 0, "coarse_cells = 0 must be an integer in 1..8"),
+    ("coarse_cells", 2.0, "coarse_cells = 2.0 must be an integer"),
+    ("nonsymmetric_solver", "cg", "nonsymmetric_solver = 'cg' is not one of"),
+    ("cluster_rounds", 9, "cluster_rounds = 9 must be an integer in 1..4"),
+])
+def test_unknown_solver_option_is_refused_not_replaced(option, value, text):
+    """A misspelt preconditioner or solver is an error naming it, not a silent
+    block-Jacobi CG (these checks sat unreachable after a return until 2026-12-24)."""
+    from jaxsusp.simulate import make_simulation
+    scene = Scene(phi=0.3, n_particles=20, mu=("constant", 0.5), reduced_shear_rate=1.0)
+    with pytest.raises(ValueError, match=re.escape(text)):
+        make_simulation(scene, **{option: value})
 
 
 # ------------------------------------------------------------------ 4. command line

@@ -55,6 +55,31 @@ def test_split_operator_is_the_pair_operator_and_the_dense_matrix(lubricated):
     np.testing.assert_allclose(hydro.apply_split(drag_only, v), hydro.apply(None, v), rtol=1e-15)
 
 
+def test_split_operator_with_factored_springs_is_the_unfolded_sum(lubricated):
+    """Springs in factored form (contact_forces.SpringBlocks, a non-symmetric H as the
+    load coupling makes it) added block by block give the split operator of the
+    lubrication plus the unfolded (P, 12, 12) springs; without lubrication too."""
+    from jaxsusp.contact_forces import SpringBlocks
+    hydro, _, _, nf = lubricated
+    rng = np.random.default_rng(4)
+    p = nf.fu.shape[0]
+    springs = SpringBlocks(nf.i, nf.j, jnp.asarray(rng.normal(size=(p, 6, 6))),
+                           jnp.asarray(np.c_[np.ones((p, 3)), rng.uniform(1, 1.4, (p, 1)).repeat(3, 1)]),
+                           jnp.asarray(np.c_[-np.ones((p, 3)), rng.uniform(1, 1.4, (p, 1)).repeat(3, 1)])).scaled(0.3)
+    full = springs.full()
+    assert float(jnp.abs(full - jnp.swapaxes(full, 1, 2)).max()) > 0.1    # not symmetric
+    for lub in (nf, None):
+        want = hydro.split(nf._replace(fu=nf.fu + full) if lub is not None
+                           else hydrodynamics.NearField(nf.i, nf.j, full, None, None, None, None))
+        got = hydro.split(lub, springs=springs)
+        for name in ("diag", "upper", "lower"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-13,
+                                       atol=1e-13 * float(jnp.abs(getattr(want, name)).max()))
+        np.testing.assert_array_equal(got.i, want.i)
+    with pytest.raises(ValueError, match="diag"):
+        hydro.split(nf, diag=want.diag, springs=springs)
+
+
 def test_split_operator_has_the_pair_operators_derivative(lubricated):
     """Forward mode through the assembly in the positions: both forms give the same tangent."""
     hydro, operator, u, _ = lubricated

@@ -124,7 +124,7 @@ def test_forward_derivative_through_the_preconditioned_solve():
     drag = jax.vmap(jnp.diag)(jnp.concatenate([jnp.full((N, 3), 6 * jnp.pi), jnp.full((N, 3), 8 * jnp.pi)], 1))
 
     def solve(s):
-        o = op._replace(diag=drag + s * (op.diag - drag), upper=s * op.upper, lower=s * op.lower)
+        o = op._replace(diag=drag + s * (op.diag - drag), upper_t=s * op.upper_t, lower_t=s * op.lower_t)
         m = _tl.two_level_preconditioner(o, _solve.block_jacobi(o.diag), sp)
         x, _ = _solve.pcg(lambda v: _apply(o, v), b, m, tol=1e-13, maxiter=3000)
         return jnp.sum(x * x)
