@@ -35,6 +35,7 @@ from _common import add_tag_argument, peak_rss_mb, tagged, write  # noqa: E402
 from jaxsusp.neighbours import advance_until, capacity  # noqa: E402
 from jaxsusp.packing import random_packing  # noqa: E402
 from jaxsusp.scene import Scene  # noqa: E402
+from jaxsusp.stats import block_average  # noqa: E402
 from jaxsusp.simulate import make_simulation  # noqa: E402
 
 
@@ -43,6 +44,7 @@ def main():
     ap.add_argument("--strain", type=float, default=2.0)
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--phi", type=float, default=0.45)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the initial packing (another realisation of the scene)")
     ap.add_argument("--integrator", default="implicit", choices=["implicit", "euler", "adaptive"])
     ap.add_argument("--step-tol", type=float, default=None)
     add_tag_argument(ap)
@@ -58,7 +60,8 @@ def main():
     args = ap.parse_args()
     if args.rules and args.step_tol is not None:
         ap.error("--rules and --step-tol: give one")
-    scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator)
+    scene = Scene(phi=args.phi, n_particles=args.n, mu=("constant", 1.0), reduced_shear_rate=1.0, integrator=args.integrator,
+                  seed=args.seed)
     x, _ = random_packing(scene)
     t0 = time.perf_counter()
     if args.rules:
@@ -118,7 +121,10 @@ def main():
         "ms_per_step": 1e3 * wall / max(steps, 1),
         "cg_iterations_max": max(iters),
         "cg_iterations_mean": total_iterations / max(steps, 1),
+        "seed": args.seed,
         "eta_mean_last_half": float(np.mean(etas[len(etas) // 2 :])),
+        # Of the 0.05-strain chunk means, corrected for their correlation (blocking).
+        "eta_stderr_last_half": float(block_average(np.array(etas[len(etas) // 2 :]), min_blocks=4).stderr),
         "peak_rss_MiB": peak_rss_mb(),
         "lfdem_reference_s": 40.0,
     }
