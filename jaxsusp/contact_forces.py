@@ -355,9 +355,9 @@ def stiffness_blocks(geom, k: ContactStiffness, friction: bool = True) -> Spring
         # The load coupling: the force c (J_n V) at the contact point enters with a minus sign.
         hc = jnp.concatenate([k.c, jnp.cross(n, k.c)], -1)
         h = h - k.ks[:, None, None] * outer(hs, hs) - outer(hc, hn)
-    one = jnp.ones_like(geom.a_i)[:, None]
-    scale_i = jnp.concatenate([jnp.broadcast_to(one, (one.shape[0], 3)), jnp.repeat(geom.a_i[:, None], 3, 1)], 1)
-    scale_j = jnp.concatenate([-jnp.broadcast_to(one, (one.shape[0], 3)), jnp.repeat(geom.a_j[:, None], 3, 1)], 1)
+    ones = jnp.ones((n.shape[0], 3), n.dtype)
+    scale_i = jnp.concatenate([ones, geom.a_i[:, None] * ones], 1)
+    scale_j = jnp.concatenate([-ones, geom.a_j[:, None] * ones], 1)
     return SpringBlocks(geom.i, geom.j, h, scale_i, scale_j)
 
 
