@@ -17,6 +17,7 @@ from inverse.ensemble import shear_members
 from jaxsusp.closure import TABLE3, viscosity_vs_rate, viscosity_vs_stress
 from jaxsusp.friction import brizmer_law, constant
 from jaxsusp.scene import Scene
+from jaxsusp.simulate import make_simulation
 
 # One Simulation serves every rate-controlled point below (Gamma enters through Params).
 # The step without the consistent step's options: the gradient checks below
@@ -285,14 +286,28 @@ def test_bad_input_errors(ensembles):
 def test_stress_control_similarity_identity():
     """Stress control: eta_S depends on Sigma_12 and Lc only through Sigma_12/Sigma_c
     (inertia-free dynamics in strain, eq. 3.3), so d<eta>/d ln Lc = -d<eta>/d ln Sigma_12.
-    Both come from forward mode and are checked against central differences (CRN)."""
+    Both come from forward mode and are checked against central differences (CRN).
+
+    The identity is exact for the step with lubrication at the start geometry
+    (lubrication_midpoint off: to 1e-11 measured). The default consistent step
+    takes lubrication at the midpoint its warm start predicts, and the ensemble's
+    states carry the guess of the reference run: the window's first step predicts
+    its midpoint from velocities of the unperturbed stress, which a change of
+    Sigma_12 rescales and a change of Lc does not, so the identity holds there to
+    the size of that first-step error (3e-5 and 1.6e-4 measured for the two
+    members). The differences need the solve to 1e-11: BiCGStab (the consistent
+    step's non-symmetric springs) to 1e-9 leaves 4e-4 of noise in them at h = 1e-5."""
     scene = Scene(phi=0.45, n_particles=30, mu=("brizmer",), control="stress", reduced_stress=3.0, dt=1e-3)
-    e = sf.presheared_ensemble(scene, 2, 0.2, seed0=50)
     wrt = ("log_lc", "log_stress")
-    check = sf.finite_difference_check(e, window=WINDOW, relax=RELAX, wrt=wrt, observables=("eta",))
-    assert check.max_rel_error < 1e-4
-    j = check.jacobian[:, 0, :]
-    np.testing.assert_allclose(j[:, 0], -j[:, 1], rtol=1e-6, atol=1e-9 * np.abs(j).max())
+    for midpoint, identity_rtol in ((False, 1e-9), (True, 5e-4)):
+        sim = make_simulation(scene, cg_tol=1e-11, lubrication_midpoint=midpoint)
+        e = sf.presheared_ensemble(scene, 2, 0.2, seed0=50, cg_tol=1e-11, simulation=sim)
+        check = sf.finite_difference_check(e, window=WINDOW, relax=RELAX, wrt=wrt, observables=("eta",))
+        assert check.max_rel_error < 1e-4, (midpoint, check.max_rel_error)
+        j = check.jacobian[:, 0, :]
+        np.testing.assert_allclose(j[:, 0], -j[:, 1], rtol=identity_rtol, atol=1e-9 * np.abs(j).max())
+        if midpoint:  # broken, if slightly, by the midpoint: the two checks differ
+            assert np.max(np.abs(j[:, 0] + j[:, 1]) / np.abs(j[:, 0])) > 1e-8
 
 
 # --------------------------------------------------------------------------- rheometer targets

@@ -292,18 +292,21 @@ def test_elastic_contacts_keep_their_stick_at_low_gamma():
     """At constant mu the stick/slip statistics do not depend on Gamma between 0.01
     (every contact elastic: Fn/Lc ~ 1e-2, delta << delta_c, Hertz force ~ delta^(3/2))
     and 1 (plastic): converged at a fixed step 5e-5, the sliding fraction is 0.18 and
-    0.19 (N = 60, benchmarks/results/constant_mu_rate_dependence*.md). The automatic
-    step reproduces that because it bounds the overlap change of elastic contacts
-    (compression_fraction = 0.1 of delta_c). Without that bound (the step as it was) the
-    elastic contacts chatter open, lose their tangential history and slide (0.70 at
-    N = 60, eta 43 % low). N = 40, mu = 1, phi = 0.45, one packing, 0.5 strain after a
-    0.5 pre-shear (measured with the bound on every elastic contact: 0.27, without it
-    0.64, at Gamma = 1 0.22)."""
+    0.19 (N = 60, benchmarks/results/constant_mu_rate_dependence*.md). The default
+    step (error-controlled, step_tol 0.01) reproduces that: 0.197 at Gamma 0.01
+    against 0.210 at 1 (N = 40, mu = 1, phi = 0.45, one packing, 0.5 strain after a
+    0.5 pre-shear). The step rules alone (step_tol = "rules") need the bound on the
+    overlap change of elastic contacts (compression_fraction = 0.1 of delta_c):
+    0.268 with it; without it the elastic contacts chatter open, lose their
+    tangential history and slide, 0.572 (0.70 at N = 60, eta 43 % low). The error
+    control does not use that bound (the same steps with and without it)."""
     scene = Scene(phi=0.45, n_particles=40, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=1000)
     low, _ = _sliding_fraction(make_simulation(scene), scene, 0.01, 0.5, 0.5)
     plastic, _ = _sliding_fraction(make_simulation(scene), scene, 1.0, 0.5, 0.5)
-    unbounded, _ = _sliding_fraction(make_simulation(scene, compression_fraction=None), scene, 0.01, 0.5, 0.5)
+    rules, _ = _sliding_fraction(make_simulation(scene, step_tol="rules"), scene, 0.01, 0.5, 0.5)
+    unbounded, _ = _sliding_fraction(make_simulation(scene, step_tol="rules", compression_fraction=None), scene, 0.01, 0.5, 0.5)
     assert abs(low - plastic) < 0.1, (low, plastic)
+    assert abs(rules - plastic) < 0.1, (rules, plastic)
     assert unbounded > plastic + 0.3, (unbounded, plastic)  # the defect the bound removes
 
 
