@@ -10,7 +10,7 @@ them). It prints the best and the quartiles of ms per step, the steps, the
 iterations (total and the largest of one solve), the dense fallbacks and eta
 of the chunk (the same to the solver tolerance); writes results/two_level.{json,md}.
 
-Usage: python benchmarks/two_level.py [--phi 0.45 0.53] [--cells 2 3 4]
+Usage: python benchmarks/two_level.py [--phi 0.45 0.53] [--cells 2 3 4] [--tag TAG]
 """
 import argparse
 
@@ -19,13 +19,14 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
-from _common import add_interleaved_arguments, interleaved_rows, write  # noqa: E402
+from _common import add_interleaved_arguments, add_tag_argument, interleaved_rows, tagged, write  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser()
     add_interleaved_arguments(ap, repeats=15)
     ap.add_argument("--cells", type=int, nargs="+", default=[2, 3, 4])
+    add_tag_argument(ap)
     args = ap.parse_args()
     variants = [("block Jacobi", {})] + [(f"two-level, {c}^3 cells", dict(preconditioner="two_level", coarse_cells=c))
                                          for c in args.cells]
@@ -40,7 +41,7 @@ def main():
     table += (f"\n\nN = {args.n}, constant mu = 1, Gamma = 1, after {args.preshear} strain; each preconditioner timed "
               f"{args.repeats} times over the same {args.chunk}-strain chunk, interleaved; the scene's default step "
               "(consistent, BiCGStab: two preconditioner calls per iteration).")
-    write("two_level", {"rows": rows}, table)
+    write(tagged("two_level", args.tag), {"rows": rows}, table)
 
 
 if __name__ == "__main__":
