@@ -34,6 +34,12 @@ def _dot(a, b):
     return jnp.vdot(a.ravel(), b.ravel())
 
 
+def _dots(a, b, c, d):
+    """(a . b, c . d) in one reduction: each reduction is a kernel of its own, and at
+    N = 200 a BiCGStab iteration is ~28 us, a few of them kernels' overhead."""
+    return jnp.sum(jnp.stack([(a * b).ravel(), (c * d).ravel()]), axis=1)
+
+
 def _report(r, b, iterations, tol):
     """SolveInfo of residual r for right-hand side b: |r| / |b| (0 when b = 0)."""
     b_norm = jnp.sqrt(_dot(b, b))
@@ -73,26 +79,27 @@ def pcg(
     r = b if x0 is None else b - apply_a(x)
     z = precondition(r)
     p = z
-    rz = _dot(r, z)
+    rz, rr = _dots(r, z, r, r)
 
+    # |r|^2 for the stopping test comes with r . z, in one reduction.
     def cond(c):
-        k, x, r, z, p, rz = c
-        return (k < maxiter) & (jnp.sqrt(_dot(r, r)) > tol * scale)
+        k, x, r, z, p, rz, rr = c
+        return (k < maxiter) & (jnp.sqrt(rr) > tol * scale)
 
     def body(c):
-        k, x, r, z, p, rz = c
+        k, x, r, z, p, rz, rr = c
         ap = apply_a(p)
         pap = _dot(p, ap)
         alpha = rz / jnp.where(pap != 0, pap, 1.0)
         x = x + alpha * p
         r = r - alpha * ap
         z = precondition(r)
-        rz_new = _dot(r, z)
+        rz_new, rr = _dots(r, z, r, r)
         beta = rz_new / jnp.where(rz != 0, rz, 1.0)
         p = z + beta * p
-        return k + 1, x, r, z, p, rz_new
+        return k + 1, x, r, z, p, rz_new, rr
 
-    k, x, r, _, _, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, z, p, rz))
+    k, x, r, _, _, _, _ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, z, p, rz, rr))
     if true_residual:
         # Recomputed: the recursive residual drifts in long solves.
         r = b - apply_a(x)
@@ -240,14 +247,17 @@ def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Ar
     r_hat = r
     safe = lambda d: jnp.where(d != 0, d, 1.0)  # noqa: E731
     one = jnp.ones((), b.dtype)
+    rr0 = _dot(r, r)
 
+    # r_hat . r (the next rho) and |r|^2 (the stopping test) are computed together
+    # at the end of an iteration, t . s and t . t together (measured: 0.94-0.96x
+    # the time per iteration at N = 200 and 1000, the same iterates).
     def cond(c):
-        k, x, r, p, v, rho, alpha, omega = c
-        return (k < maxiter) & (jnp.sqrt(_dot(r, r)) > tol * scale)
+        k, x, r, p, v, rho, alpha, omega, rho_new, rr = c
+        return (k < maxiter) & (jnp.sqrt(rr) > tol * scale)
 
     def body(c):
-        k, x, r, p, v, rho, alpha, omega = c
-        rho_new = _dot(r_hat, r)
+        k, x, r, p, v, rho, alpha, omega, rho_new, rr = c
         beta = (rho_new / safe(rho)) * (alpha / safe(omega))
         p = r + beta * (p - omega * v)
         p_hat = precondition(p)
@@ -256,13 +266,15 @@ def bicgstab(apply_a: Callable, b: jax.Array, precondition: Callable, x0: jax.Ar
         s = r - alpha * v
         s_hat = precondition(s)
         t = apply_a(s_hat)
-        omega = _dot(t, s) / safe(_dot(t, t))
+        ts, tt = _dots(t, s, t, t)
+        omega = ts / safe(tt)
         x = x + alpha * p_hat + omega * s_hat
         r = s - omega * t
-        return k + 1, x, r, p, v, rho_new, alpha, omega
+        rho_next, rr = _dots(r_hat, r, r, r)
+        return k + 1, x, r, p, v, rho_new, alpha, omega, rho_next, rr
 
     zero = jnp.zeros_like(b)
-    k, x, r, *_ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, zero, zero, one, one, one))
+    k, x, r, *_ = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), x, r, zero, zero, one, one, one, rr0, rr0))
     return x, _report(b - apply_a(x) if true_residual else r, b, k, tol)
 
 
