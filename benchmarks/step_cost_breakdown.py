@@ -66,9 +66,10 @@ def main():
         ("pairs in range (packing)", best_ms(lambda g: _nb.pairs_in_range(g, k_slots), geom_all)),
         ("lubrication blocks (assemble)", best_ms(hydro.assemble, geom)),
         ("contact forces", best_ms(lambda g, yy: _cf.contact_forces(g, yy, p), geom, y)),
-        ("spring blocks (factored, contact_forces.stiffness_blocks)", best_ms(lambda g: _cf.stiffness_blocks(g, k).h, geom)),
+        ("spring blocks (factored, contact_forces.stiffness_blocks)", best_ms(lambda g: _cf.stiffness_blocks(g, k), geom)),
+        # The whole operator returned, so that none of its blocks is compiled away.
         ("split operator (lubrication + springs, diagonal blocks)",
-         best_ms(lambda f, s_: hydro.split(f, springs=s_).upper_t, nf, springs)),
+         best_ms(lambda f, s_: hydro.split(f, springs=s_), nf, springs)),
         ("block-Jacobi preconditioner (build + apply)",
          best_ms(lambda d: _solve.block_jacobi(d)(jnp.ones((n, 6))), split.diag)),
         ("one matrix-vector product", best_ms(lambda o, v: jax.lax.fori_loop(0, 10, lambda i, w: hydro.apply_split(o, w) * 1e-2, v),

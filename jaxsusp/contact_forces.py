@@ -307,10 +307,10 @@ class SpringBlocks(NamedTuple):
     scale_i: jax.Array
     scale_j: jax.Array
 
-    def block(self, row: str, col: str):
-        """(P, 6, 6) S_row H S_col, row and col "i" or "j": the pair's (row, col) block."""
-        s = {"i": self.scale_i, "j": self.scale_j}
-        return s[row][:, :, None] * self.h * s[col][:, None, :]
+    def blocks(self):
+        """(P, 2, 2, 6, 6) S_a H S_b for a, b in (i, j): the pair's four 6 x 6 blocks."""
+        scale = jnp.stack([self.scale_i, self.scale_j], 1)                       # (P, 2, 6)
+        return scale[:, :, None, :, None] * self.h[:, None, None] * scale[:, None, :, None, :]
 
     def scaled(self, factor):
         """The blocks times a scalar (dt: stiffness -> resistance over the step)."""
@@ -318,8 +318,7 @@ class SpringBlocks(NamedTuple):
 
     def full(self):
         """(P, 12, 12) blocks on (V_i, V_j): stiffness_pair_blocks."""
-        return jnp.concatenate([jnp.concatenate([self.block("i", "i"), self.block("i", "j")], -1),
-                                jnp.concatenate([self.block("j", "i"), self.block("j", "j")], -1)], -2)
+        return jnp.swapaxes(self.blocks(), 2, 3).reshape(self.h.shape[0], 12, 12)
 
 
 def stiffness_blocks(geom, k: ContactStiffness, friction: bool = True) -> SpringBlocks:

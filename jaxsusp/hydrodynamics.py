@@ -144,6 +144,7 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         axis=1,
     )
     einstein = (20.0 / 3.0) * jnp.pi * eta * radii**3
+    drag_blocks = jax.vmap(jnp.diag)(drag)  # (N, 6, 6)
 
     from . import lubrication as _lub
 
@@ -181,10 +182,9 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         return out + _scatter(nf, jnp.einsum("pkl,pl->pk", nf.fu, _gather(nf, V)))
 
     def diagonal_blocks(nf):
-        diag = jax.vmap(jnp.diag)(drag)
         if nf is None:
-            return diag
-        return diag.at[nf.i].add(nf.fu[:, :6, :6]).at[nf.j].add(nf.fu[:, 6:, 6:])
+            return drag_blocks
+        return drag_blocks.at[nf.i].add(nf.fu[:, :6, :6]).at[nf.j].add(nf.fu[:, 6:, 6:])
 
     def split(nf, diag=None, springs=None):
         if springs is None:
@@ -197,12 +197,10 @@ def near_field_model(radii, lubrication: bool = True, gap_cutoff: float = 0.5, e
         # The four 6 x 6 blocks of every pair in one pass, (P, 2, 2, 6, 6): the
         # factored springs' H scaled by rows and columns plus the lubrication's
         # blocks, never the (P, 12, 12) sum.
-        scale = jnp.stack([springs.scale_i, springs.scale_j], 1)                 # (P, 2, 6)
-        blocks = scale[:, :, None, :, None] * springs.h[:, None, None] * scale[:, None, :, None, :]
+        blocks = springs.blocks()
         if nf is not None:
-            p = nf.fu.shape[0]
-            blocks = blocks + jnp.swapaxes(nf.fu.reshape(p, 2, 6, 2, 6), 2, 3)
-        diag = jax.vmap(jnp.diag)(drag).at[springs.i].add(blocks[:, 0, 0]).at[springs.j].add(blocks[:, 1, 1])
+            blocks = blocks + jnp.swapaxes(nf.fu.reshape(nf.fu.shape[0], 2, 6, 2, 6), 2, 3)
+        diag = drag_blocks.at[springs.i].add(blocks[:, 0, 0]).at[springs.j].add(blocks[:, 1, 1])
         return SplitOperator(diag, springs.i, springs.j, _pairs_last(blocks[:, 0, 1]), _pairs_last(blocks[:, 1, 0]))
 
     def apply_split(op, V):
