@@ -54,6 +54,8 @@ def main():
     ap.add_argument("--preconditioner", default=None, choices=["block_jacobi", "two_level"],
                     help="the near-field preconditioner (make_simulation's; default block Jacobi)")
     ap.add_argument("--coarse-cells", type=int, default=None, help="cells per side of two_level")
+    ap.add_argument("--coarse-motions", type=int, default=None, choices=[3, 6],
+                    help="two_level's coarse space: the cells' rigid motions (6, the default) or translations (3)")
     ap.add_argument("--rules", action="store_true",
                     help="the step rules without the consistent step (step_tol 'rules', load_coupling and "
                          "lubrication_midpoint off)")
@@ -74,6 +76,8 @@ def main():
         kw["preconditioner"] = args.preconditioner
     if args.coarse_cells is not None:
         kw["coarse_cells"] = args.coarse_cells
+    if args.coarse_motions is not None:
+        kw["coarse_motions"] = args.coarse_motions
     sim = make_simulation(scene, **kw)
     st = sim.init(x / scene.box_length)
     # Compile on a tiny chunk (a first call of the same jitted function).
@@ -113,6 +117,7 @@ def main():
         "nonsymmetric_solver": args.solver or "bicgstab",
         "preconditioner": args.preconditioner or "block_jacobi",
         "coarse_cells": args.coarse_cells,
+        "coarse_motions": args.coarse_motions,
         "compile_s": t_compile,
         "wall_s": wall,
         "wall_including_compile_s": wall + t_compile,

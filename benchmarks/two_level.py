@@ -25,11 +25,15 @@ from _common import add_interleaved_arguments, add_tag_argument, interleaved_row
 def main():
     ap = argparse.ArgumentParser()
     add_interleaved_arguments(ap, repeats=15)
-    ap.add_argument("--cells", type=int, nargs="+", default=[2, 3, 4])
+    ap.add_argument("--cells", type=int, nargs="*", default=[2, 3, 4])
+    ap.add_argument("--translations", type=int, nargs="*", default=[],
+                    help="cells per side of two-level variants with the cells' translations only")
     add_tag_argument(ap)
     args = ap.parse_args()
     variants = [("block Jacobi", {})] + [(f"two-level, {c}^3 cells", dict(preconditioner="two_level", coarse_cells=c))
                                          for c in args.cells]
+    variants += [(f"two-level, {c}^3 cells, translations", dict(preconditioner="two_level", coarse_cells=c,
+                                                                 coarse_motions=3)) for c in args.translations]
     rows = interleaved_rows(args, "preconditioner", variants)
     base = {r["phi"]: r["ms_best"] for r in rows if r["preconditioner"] == "block Jacobi"}
     table = ("| phi | preconditioner | ms/step best | quartile 1 | median | x block Jacobi (best) | steps | iterations | "

@@ -102,6 +102,7 @@ def make_simulation(
     preconditioner: str = "block_jacobi",
     cluster_rounds: int = 2,
     coarse_cells: int = 3,
+    coarse_motions: int = 6,
     step_tol: float | str | None = None,
     load_coupling: bool | None = None,
     lubrication_midpoint: bool | None = None,
@@ -122,7 +123,7 @@ def make_simulation(
         10 cg_tol (jaxsusp.velocity.FAR_FIELD_TOL_FACTOR, where the measured
         velocity errors behind it are).
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
-        cluster_rounds, coarse_cells, load_coupling, lubrication_midpoint,
+        cluster_rounds, coarse_cells, coarse_motions, load_coupling, lubrication_midpoint,
         nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
         ``load_coupling`` and ``lubrication_midpoint`` None take the scene's
         Scene.consistent_step; a value given here overrides it.
@@ -146,7 +147,7 @@ def make_simulation(
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds,
                                load_coupling=load_coupling, lubrication_midpoint=lubrication_midpoint,
                                nonsymmetric_solver=nonsymmetric_solver, coarse_cells=coarse_cells,
-                               far_field_tol=far_field_tol)
+                               coarse_motions=coarse_motions, far_field_tol=far_field_tol)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     # The key holds the tolerance and the options in use (given here or by the scene;

@@ -25,6 +25,11 @@ positive definite where A is (CG stays CG) and a fixed linear map otherwise
 (BiCGStab, GMRES). The cells are integers of the positions: no derivative
 flows through them; forward-mode derivatives go through the inverse.
 
+With motions = 3 the coarse space is the cells' translations only,
+W_i = [I, 0]^T (6 x 3): the soft modes are 80-98 % translational, and
+A_c = W^T A W is then the sum of the force-velocity 3 x 3 blocks, (3 C, 3 C),
+with no cross products and an inverse 8x smaller.
+
 Units: a1 = 1; shapes N particles, P packed pairs, C cells.
 """
 from __future__ import annotations
@@ -43,11 +48,13 @@ class CoarseSpace(NamedTuple):
     cell: (N,) int32 cell of each particle, in 0 .. n_cells - 1.
     r: (N, 3) r_i = x_i - x_c, the particle's position from its cell's centre (a1).
     n_cells: number of cells C (static).
+    motions: 6 (the cells' rigid motions) or 3 (their translations only; static).
     """
 
     cell: jax.Array
     r: jax.Array
     n_cells: int
+    motions: int = 6
 
 
 def _cross_matrix(r):
@@ -66,13 +73,14 @@ def rigid_maps(space: CoarseSpace):
     return jnp.concatenate([jnp.concatenate([eye, -_cross_matrix(r)], -1), jnp.concatenate([zero, eye], -1)], -2)
 
 
-def rigid_cells(u, box, cells_per_side: int) -> CoarseSpace:
+def rigid_cells(u, box, cells_per_side: int, motions: int = 6) -> CoarseSpace:
     """Coarse space of the rigid motions of cells_per_side^3 cells.
 
     Args:
       u: (N, 3) fractional positions (wrapped into [0, 1) here).
       box: (3, 3) box matrix, x = box @ u (jaxsusp.neighbours.box_matrix).
       cells_per_side: static number n of cells along each fractional axis.
+      motions: 6, the cells' rigid motions, or 3, their translations only.
     Returns:
       CoarseSpace with C = n^3 cells (empty cells give zero rows of W^T A W:
       the preconditioner replaces them by identity).
@@ -80,10 +88,12 @@ def rigid_cells(u, box, cells_per_side: int) -> CoarseSpace:
     n = int(cells_per_side)
     if n < 1:
         raise ValueError(f"rigid_cells: cells_per_side = {cells_per_side} must be >= 1")
+    if motions not in (3, 6):
+        raise ValueError(f"rigid_cells: motions = {motions!r} must be 6 (rigid motions) or 3 (translations)")
     u = jnp.mod(u, 1.0)
     ijk = jnp.clip(jnp.floor(u * n).astype(jnp.int32), 0, n - 1)
     cell = (ijk[:, 0] * n + ijk[:, 1]) * n + ijk[:, 2]
-    return CoarseSpace(cell, (u - (ijk + 0.5) / n) @ box.T, n**3)
+    return CoarseSpace(cell, (u - (ijk + 0.5) / n) @ box.T, n**3, motions)
 
 
 def _galerkin_block(b, r_i, r_j):
@@ -105,20 +115,30 @@ def _galerkin_block(b, r_i, r_j):
 
 
 def coarse_operator(op, space: CoarseSpace):
-    """W^T A W, (6 C, 6 C), of a jaxsusp.hydrodynamics.SplitOperator."""
+    """W^T A W, (m C, m C) with m = space.motions, of a jaxsusp.hydrodynamics.SplitOperator.
+
+    With translations only, W_i = [I, 0]^T and W_i^T B W_j is B's force-velocity
+    3 x 3 block."""
     c, r = space.cell, space.r
-    nc = space.n_cells
-    a_c = jnp.zeros((nc, nc, 6, 6), r.dtype)
-    a_c = a_c.at[c, c].add(_galerkin_block(op.diag, r, r))
+    nc, m = space.n_cells, space.motions
+    a_c = jnp.zeros((nc, nc, m, m), r.dtype)
+    if m == 3:
+        a_c = a_c.at[c, c].add(op.diag[:, :3, :3])
+    else:
+        a_c = a_c.at[c, c].add(_galerkin_block(op.diag, r, r))
     if op.i is not None:
         # Padding pairs point outside 0..N-1 or carry zero blocks: either adds nothing.
         n = r.shape[0]
         i, j = jnp.minimum(op.i, n - 1), jnp.minimum(op.j, n - 1)
-        a_c = a_c.at[c[i], c[j]].add(_galerkin_block(op.upper, r[i], r[j]))
-        a_c = a_c.at[c[j], c[i]].add(_galerkin_block(op.lower, r[j], r[i]))
-    a_c = jnp.transpose(a_c, (0, 2, 1, 3)).reshape(6 * nc, 6 * nc)
+        if m == 3:
+            a_c = a_c.at[c[i], c[j]].add(jnp.moveaxis(op.upper_t[:3, :3], -1, 0))
+            a_c = a_c.at[c[j], c[i]].add(jnp.moveaxis(op.lower_t[:3, :3], -1, 0))
+        else:
+            a_c = a_c.at[c[i], c[j]].add(_galerkin_block(op.upper, r[i], r[j]))
+            a_c = a_c.at[c[j], c[i]].add(_galerkin_block(op.lower, r[j], r[i]))
+    a_c = jnp.transpose(a_c, (0, 2, 1, 3)).reshape(m * nc, m * nc)
     # Empty cells: identity rows, decoupled from the rest (their W^T r is zero).
-    empty = jnp.repeat(jnp.zeros(nc, bool).at[c].set(True), 6) == 0
+    empty = jnp.repeat(jnp.zeros(nc, bool).at[c].set(True), m) == 0
     return jnp.where(empty[:, None] | empty[None, :], jnp.diag(empty.astype(r.dtype)), a_c)
 
 
@@ -131,10 +151,16 @@ def two_level_preconditioner(op, smoother: Callable, space: CoarseSpace) -> Call
       space: the coarse space (rigid_cells).
     """
     nc = space.n_cells
-    w = rigid_maps(space)
-    # An explicit inverse: one (6 C)^2 product per application, where two
+    # An explicit inverse: one (m C)^2 product per application, where two
     # triangular solves of an LU cost several times more on the CPU.
     inv = jnp.linalg.inv(coarse_operator(op, space))
+    if space.motions == 3:
+        def apply(r):
+            y_c = (inv @ jax.ops.segment_sum(r[:, :3], space.cell, nc).reshape(-1)).reshape(nc, 3)
+            return smoother(r) + jnp.pad(y_c[space.cell], ((0, 0), (0, 3)))
+
+        return apply
+    w = rigid_maps(space)
 
     def apply(r):
         r_c = jax.ops.segment_sum(jnp.einsum("nba,nb->na", w, r), space.cell, nc)

@@ -107,6 +107,7 @@ class SolveSettings:
     cluster_rounds: int = 2
     member_axis: str | None = None
     coarse_cells: int = 3
+    coarse_motions: int = 6
     load_coupling: bool = False
     lubrication_midpoint: bool = False
     nonsymmetric_solver: str = "bicgstab"
@@ -121,6 +122,9 @@ class SolveSettings:
                              "'block_jacobi', 'cluster', 'two_level'")
         if not (isinstance(self.coarse_cells, int) and 1 <= self.coarse_cells <= 8):
             raise ValueError(f"SolveSettings: coarse_cells = {self.coarse_cells!r} must be an integer in 1..8")
+        if self.coarse_motions not in (3, 6):
+            raise ValueError(f"SolveSettings: coarse_motions = {self.coarse_motions!r} must be 6 (the cells' rigid "
+                             "motions) or 3 (their translations)")
         if self.nonsymmetric_solver not in ("bicgstab", "gmres"):
             raise ValueError(f"SolveSettings: nonsymmetric_solver = {self.nonsymmetric_solver!r} is not one of "
                              "'bicgstab', 'gmres'")
@@ -367,7 +371,8 @@ def make_evaluate(*, radii, box_length: float, contact: bool, friction: bool, lu
         if settings.preconditioner == "cluster" and ff is None and has_pairs:
             precond = _clusters.cluster_block_jacobi(diag, geom.i, geom.j, unfolded().fu, rounds=settings.cluster_rounds)
         elif settings.preconditioner == "two_level" and ff is None and has_pairs:
-            space = _two_level.rigid_cells(state.u, _nb.box_matrix(L, state.offset), settings.coarse_cells)
+            space = _two_level.rigid_cells(state.u, _nb.box_matrix(L, state.offset), settings.coarse_cells,
+                                             settings.coarse_motions)
             precond = _two_level.two_level_preconditioner(split_op, _solve.block_jacobi(diag), space)
         else:
             precond = _solve.block_jacobi(diag)

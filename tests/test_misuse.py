@@ -287,6 +287,7 @@ def test_runner_caps_steps_per_chunk(scene):
     ("preconditioner", "twolevel", "preconditioner = 'twolevel' is not one of"),
     ("coarse_cells", 0, "coarse_cells = 0 must be an integer in 1..8"),
     ("coarse_cells", 2.0, "coarse_cells = 2.0 must be an integer"),
+    ("coarse_motions", 4, "coarse_motions = 4 must be 6"),
     ("nonsymmetric_solver", "cg", "nonsymmetric_solver = 'cg' is not one of"),
     ("cluster_rounds", 9, "cluster_rounds = 9 must be an integer in 1..4"),
 ])

@@ -55,6 +55,12 @@ def _network(seed=0, stiff=400.0, offset=0.3):
 _apply = _model.apply_split
 
 
+def _dense(op):
+    """(6 N, 6 N) matrix of a SplitOperator, column by column of its product."""
+    eye = jnp.eye(6 * N).reshape(6 * N, N, 6)
+    return np.asarray(jax.vmap(lambda e: _apply(op, e).reshape(-1))(eye)).T
+
+
 def test_cell_rigid_motion():
     """W_i (U, Omega) = (U + Omega x (x_i - x_c), Omega), x_c the centre of i's cell."""
     u, box, x, _, _ = _network()
@@ -71,19 +77,30 @@ def test_cell_rigid_motion():
     np.testing.assert_allclose(v[:, 3:], np.broadcast_to(om, (N, 3)), atol=1e-14)
     with pytest.raises(ValueError, match="cells_per_side"):
         _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 0)
+    with pytest.raises(ValueError, match="motions"):
+        _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 2, motions=4)
 
 
+@pytest.mark.parametrize("motions", [6, 3])
 @pytest.mark.parametrize("cells", [1, 2, 3])
-def test_coarse_operator_is_the_galerkin_product(cells):
+def test_coarse_operator_is_the_galerkin_product(cells, motions):
+    """W^T A W with W the rigid maps (6 motions) or their translation columns (3)."""
     u, box, _, op, a = _network(1)
-    sp = _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), cells)
-    w = np.zeros((6 * N, 6 * sp.n_cells))
-    maps = np.asarray(_tl.rigid_maps(sp))
+    # A non-symmetric rotational coupling, so that the translation block is not all of A.
+    # (Padding slots keep their zero blocks, as the solver's do.)
+    real = (np.asarray(op.i) < N).astype(float)
+    op = op._replace(upper_t=op.upper_t.at[0:3, 3:6].add(7.0 * real), diag=op.diag.at[:, 0:3, 3:6].add(-2.0))
+    a = _dense(op)
+    sp = _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), cells, motions)
+    assert sp.motions == motions
+    w = np.zeros((6 * N, motions * sp.n_cells))
+    maps = np.asarray(_tl.rigid_maps(sp))[:, :, :motions]
     for q, c in enumerate(np.asarray(sp.cell)):
-        w[6 * q:6 * q + 6, 6 * c:6 * c + 6] = maps[q]
+        w[6 * q:6 * q + 6, motions * c:motions * c + motions] = maps[q]
     want = w.T @ a @ w
     got = np.asarray(_tl.coarse_operator(op, sp))
-    occupied = np.repeat(np.bincount(np.asarray(sp.cell), minlength=sp.n_cells) > 0, 6)
+    assert got.shape == (motions * sp.n_cells,) * 2
+    occupied = np.repeat(np.bincount(np.asarray(sp.cell), minlength=sp.n_cells) > 0, motions)
     np.testing.assert_allclose(got[np.ix_(occupied, occupied)], want[np.ix_(occupied, occupied)],
                                rtol=1e-12, atol=1e-10 * np.abs(want).max())
     # Empty cells (3^3 cells for 60 particles leave some): identity, decoupled.
@@ -91,10 +108,11 @@ def test_coarse_operator_is_the_galerkin_product(cells):
     np.testing.assert_array_equal(got[np.ix_(~occupied, occupied)], 0.0)
 
 
-def test_preconditioner_is_symmetric_and_cuts_iterations_to_the_same_solution():
+@pytest.mark.parametrize("motions, fewer", [(6, 0.6), (3, 0.7)])
+def test_preconditioner_is_symmetric_and_cuts_iterations_to_the_same_solution(motions, fewer):
     u, box, _, op, a = _network(2)
     bj = _solve.block_jacobi(op.diag)
-    m = _tl.two_level_preconditioner(op, bj, _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 3))
+    m = _tl.two_level_preconditioner(op, bj, _tl.rigid_cells(jnp.asarray(u), jnp.asarray(box), 3, motions))
     rng = np.random.default_rng(4)
     p, q = jnp.asarray(rng.normal(size=(N, 6))), jnp.asarray(rng.normal(size=(N, 6)))
     np.testing.assert_allclose(float(jnp.sum(p * m(q))), float(jnp.sum(q * m(p))), rtol=1e-12)
@@ -108,7 +126,7 @@ def test_preconditioner_is_symmetric_and_cuts_iterations_to_the_same_solution():
     for x in (x_bj, x_tl):
         np.testing.assert_allclose(x, want, rtol=0, atol=1e-8 * np.abs(want).max())
     # The network's collective translations are what the cells' rigid motions remove.
-    assert int(info_tl.iterations) < 0.6 * int(info_bj.iterations), (int(info_tl.iterations), int(info_bj.iterations))
+    assert int(info_tl.iterations) < fewer * int(info_bj.iterations), (int(info_tl.iterations), int(info_bj.iterations))
     # Non-symmetric operator (BiCGStab, right-preconditioned): the same map works.
     x_bi, info_bi = _solve.bicgstab(apply, b, m, tol=1e-10, maxiter=2000)
     assert bool(info_bi.converged)
@@ -130,3 +148,41 @@ def test_forward_derivative_through_the_preconditioned_solve():
         return jnp.sum(x * x)
 
     check_grads(solve, (jnp.asarray(0.7),), order=1, modes=["fwd"], atol=1e-7, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def sheared_scene():
+    """A 60-particle LF-DEM-like scene after 0.3 strain with block Jacobi, and the
+    next 0.02 strain from there (cg_tol 1e-10, so that the preconditioners'
+    trajectories agree to far below the comparison's tolerance)."""
+    from jaxsusp.neighbours import advance_until
+    from jaxsusp.packing import random_packing
+    from jaxsusp.scene import Scene
+    from jaxsusp.simulate import make_simulation
+
+    scene = Scene(0.45, n_particles=60, mu=("constant", 1.0), reduced_shear_rate=1.0, seed=0)
+    x, _ = random_packing(scene)
+    bj = make_simulation(scene, cg_tol=1e-10)
+    _, st, _ = advance_until(bj, bj.init(x / scene.box_length), bj.params, 0.3)
+    s0 = float(st.strain)
+    _, end, stats = advance_until(bj, st, bj.params, s0 + 0.02)
+    return scene, st, end, stats
+
+
+@pytest.mark.parametrize("motions", [6, 3])
+def test_simulation_takes_the_same_steps_in_fewer_iterations(sheared_scene, motions):
+    """make_simulation(preconditioner="two_level"): the same steps, positions and
+    viscosity as block Jacobi to the solver tolerance, in fewer iterations."""
+    from jaxsusp.neighbours import advance_until
+    from jaxsusp.simulate import make_simulation
+
+    scene, st, end_bj, stats_bj = sheared_scene
+    sim = make_simulation(scene, cg_tol=1e-10, preconditioner="two_level", coarse_cells=2, coarse_motions=motions)
+    _, end, stats = advance_until(sim, st, sim.params, float(st.strain) + 0.02)
+    assert int(stats.steps) == int(stats_bj.steps)
+    assert int(stats.direct_solves) == 0 == int(stats_bj.direct_solves)
+    np.testing.assert_allclose(np.asarray(end.u), np.asarray(end_bj.u), rtol=0, atol=1e-9)
+    assert float(stats.mean["eta"]) == pytest.approx(float(stats_bj.mean["eta"]), rel=1e-7)
+    assert float(stats_bj.mean["contact_number"]) > 1.0                   # a contact network to precondition
+    assert int(stats.total_iterations) < 0.9 * int(stats_bj.total_iterations), (
+        int(stats.total_iterations), int(stats_bj.total_iterations))
