@@ -44,7 +44,20 @@ def configurations(new_api: bool):
     rows += [("fcm_tol 0.001, one level", dict(fcm_tol=1e-3, coarse_grid=None))]
     # The simulation's default since 2026-12-18: GMRES at 10 cg_tol = 1e-5.
     rows += [("fcm_tol 0.001, GMRES 1e-5 (default)", dict(fcm_tol=1e-3, gmres_tol=1e-5))]
+    params = inspect.signature(farfield_model()).parameters
+    if "coarse_precision" in params:
+        # Since 2026-12-24 the coarse grid is float32 by default; the fine one may be.
+        rows += [("fcm_tol 0.001, GMRES 1e-5, coarse grid float64", dict(fcm_tol=1e-3, gmres_tol=1e-5,
+                                                                        coarse_precision="float64")),
+                 ("fcm_tol 0.001, GMRES 1e-5, fine grid float32", dict(fcm_tol=1e-3, gmres_tol=1e-5,
+                                                                      grid_precision="float32"))]
     return rows
+
+
+def farfield_model():
+    from jaxsusp import farfield
+
+    return farfield.far_field_model
 
 
 def measure(label: str):

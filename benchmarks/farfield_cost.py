@@ -15,7 +15,7 @@ tree and --name farfield_cost_before (both tables come from the same machine,
 back to back).
 
 Usage: python benchmarks/farfield_cost.py [--quick] [--n 100 200 1000 3000] [--name NAME]
-       [--strain 0.01] [--repeats 1] [--no-viscosity]
+       [--strain 0.01] [--repeats 1] [--no-viscosity] [--fcm-precision float64|float32]
 """
 from __future__ import annotations
 
@@ -67,12 +67,13 @@ def round_trip_ms(sim, state, repeats=20):
     return fine, grid, coarse_ms
 
 
-def measure(scene, strain_warm, strain_run, repeats=1):
+def measure(scene, strain_warm, strain_run, repeats=1, **settings):
     """Wall time per step over strain_run after strain_warm (compile and warm-up
     excluded); with repeats > 1 the same stretch is rerun from the same state and
-    the fastest run is kept (the same steps each time)."""
+    the fastest run is kept (the same steps each time). ``settings``: of
+    make_simulation."""
     positions, _ = packing.random_packing(scene)
-    sim = simulate.make_simulation(scene)
+    sim = simulate.make_simulation(scene, **settings)
     st0 = sim.init(positions / scene.box_length)
     t0 = time.perf_counter()
     st0, st1, cs = advance_until(sim, st0, sim.params, strain_warm)  # compile + warm-up
@@ -112,13 +113,16 @@ def main():
     ap.add_argument("--strain", type=float, default=0.01,
                     help="strain timed per cost case (0.01: about 5 steps; more steps, less noise)")
     ap.add_argument("--repeats", type=int, default=1, help="runs of that strain per case, the fastest kept")
+    ap.add_argument("--fcm-precision", default="float64", choices=["float64", "float32"],
+                    help="the far field's fine FCM grid (make_simulation's fcm_precision)")
     args = ap.parse_args()
     base = dict(mu=("constant", 0.5), reduced_shear_rate=1.0, seed=3)
     cost_cases = [(100, 0.3)] if args.quick else [(n, 0.4) for n in args.n] + [(300, 0.5)]
     rows = []
     for n, phi in cost_cases:
         for ff in (False, True):
-            rows.append(measure(Scene(phi, n_particles=n, far_field=ff, **base), 0.004, args.strain, args.repeats))
+            rows.append(measure(Scene(phi, n_particles=n, far_field=ff, **base), 0.004, args.strain, args.repeats,
+                                fcm_precision=args.fcm_precision))
             print({k: rows[-1][k] for k in ("N", "phi", "far_field", "ms_per_step", "iterations_end",
                                             "fft_round_trips_end", "coarse_round_trips_end")}, flush=True)
     visc = []

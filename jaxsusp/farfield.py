@@ -75,6 +75,8 @@ round trips reported), right-preconditioned by a two-level scheme:
   outer iteration only corrects the fine grid's difference: 4-7 outer
   iterations instead of 24-46 (benchmarks/farfield_cost.py). A coarse round
   trip costs 0.15-0.27 of a fine one (n^3 and P^3 both smaller; same script).
+  The coarse grid computes in float32 (coarse_precision): it only
+  preconditions, so the solution is the same to the GMRES tolerance.
 
 The inner PCG stops on a loose tolerance (0.5): the flexible variant keeps the
 outer iteration exact for a preconditioner that changes between iterations.
@@ -198,6 +200,8 @@ def far_field_model(
     coarse_iterations: int = 10,
     coarse_window_tol: float | None = 3e-2,
     true_residual: bool = False,
+    grid_precision: str = "float64",
+    coarse_precision: str = "float32",
 ) -> FarFieldModel:
     """Build the coupled far-field solve (eta0 = 1, lengths in a1).
 
@@ -240,6 +244,13 @@ def far_field_model(
         fine round trip more per solve); False: GMRES's own least-squares
         residual, equal to it in exact arithmetic (tests/test_farfield.py
         compares the two).
+      grid_precision: arithmetic of the fine grid (fcm.fcm_solver's
+        precision): "float64", or "float32" (0.83x the time per step at
+        N = 1000, 0.92x at 200; the velocities move by ~1e-7 of themselves,
+        far below FCM's own 1e-3; docs/numerics.md "Far field: GMRES").
+      coarse_precision: arithmetic of the coarse grid, "float32" by default:
+        it only preconditions (flexible GMRES), so the solution is the same to
+        the GMRES tolerance, at 0.91-0.96x the time per step.
       lubrication: build the near-field correction (near_field, correction).
       gap_cutoff, taper, xi_floor: of the correction, as
         lubrication.pair_resistance (gap_cutoff in units of the pair's mean
@@ -259,7 +270,7 @@ def far_field_model(
     if coarse_iterations < 1:
         raise ValueError(f"coarse_iterations must be >= 1, got {coarse_iterations}")
     solver = _fcm.fcm_solver(float(box_length), n_grid, radii_kinds=tuple(np.unique(radii_np)), tol=fcm_tol,
-                             window_tol=window_tol, particle_radii=radii_np)
+                             window_tol=window_tol, particle_radii=radii_np, precision=grid_precision)
     coarse = None
     if coarse_grid is not None:
         auto = coarse_grid == "auto"
@@ -268,7 +279,7 @@ def far_field_model(
             if auto and n_coarse >= solver.grid.n_grid:
                 raise ValueError("no coarser grid")
             coarse = _fcm.fcm_solver(float(box_length), n_coarse, radii_kinds=tuple(np.unique(radii_np)),
-                                     tol=fcm_tol, particle_radii=radii_np,
+                                     tol=fcm_tol, particle_radii=radii_np, precision=coarse_precision,
                                      window_tol=window_tol if coarse_window_tol is None else coarse_window_tol)
         except ValueError:
             if not auto:

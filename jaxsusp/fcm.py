@@ -222,7 +222,9 @@ class FCMGrid:
     groups: the particle indices of each radius kind (tuples of ints), or
     (None,) for one group of all particles (the solver was not given the
     particle radii); half_widths: the window half width of each group (the
-    largest radius's when groups is (None,)).
+    largest radius's when groups is (None,)); precision: "float64", or
+    "float32" for the grid's arithmetic (spreading, FFTs, interpolation; the
+    particles' quantities stay float64).
     """
 
     box_length: float
@@ -233,6 +235,7 @@ class FCMGrid:
     fold_strain: bool
     groups: tuple = (None,)
     half_widths: tuple = ()
+    precision: str = "float64"
 
     def __post_init__(self):
         if not self.half_widths:
@@ -439,6 +442,8 @@ def _make_operators(grid: FCMGrid):
     keep = jnp.asarray(keep)
     n1, n2, n3 = (jnp.asarray(v) for v in (n1, n2, n3))
     two_pi_over_l = 2.0 * math.pi / grid.box_length
+    # The grid's arithmetic type; the particles' moments come back as float64.
+    wdt = jnp.float32 if grid.precision == "float32" else jnp.float64
 
     def strain(strain_offset):
         s = jnp.asarray(strain_offset, dtype=jnp.float64)
@@ -482,8 +487,8 @@ def _make_operators(grid: FCMGrid):
         zf = jnp.stack([gz_m, gz_d, rz * gz_d], axis=1)  # (N, 3, Pk)
         weights = xy[:, :, :, :, None] * zf[:, (0, 1, 1, 2), None, None, :]
         rows = ii * n + jj[:, :, None]
-        return KindWindows(index.reshape(m, -1), rows.reshape(m, -1), kk[:, 0], weights.reshape(m, 4, -1),
-                           xy.reshape(m, 4, -1), zf)
+        return KindWindows(index.reshape(m, -1), rows.reshape(m, -1), kk[:, 0], weights.reshape(m, 4, -1).astype(wdt),
+                           xy.reshape(m, 4, -1).astype(wdt), zf.astype(wdt))
 
     def windows(positions, radii, s) -> FCMWindows:
         return FCMWindows(tuple(kind_windows(take(positions, g), take(radii, g), s, p)
@@ -491,9 +496,9 @@ def _make_operators(grid: FCMGrid):
 
     def spread_w(win: FCMWindows, forces, torques, stresslets):
         g_all = stresslets + 0.5 * jnp.einsum("cdk,nk->ncd", _EPS, torques)
-        padded = jnp.zeros((n * n, n + 2 * p_max, 3), dtype=forces.dtype)
+        padded = jnp.zeros((n * n, n + 2 * p_max, 3), dtype=wdt)
         for grp, w in zip(groups, win.kinds):
-            f, g = take(forces, grp), take(g_all, grp)
+            f, g = take(forces, grp).astype(wdt), take(g_all, grp).astype(wdt)
             xy, zf = w.xy, w.z
             # values[r, k, c] = xy_M F_c z_M - (xy_x g_c0 + xy_y g_c1) z_D - xy_D g_c2 (r_z z_D):
             # the fused outer products are ~4x faster than XLA's CPU batched small matmul.
@@ -520,6 +525,7 @@ def _make_operators(grid: FCMGrid):
             u = flat[w.index]  # (N_k, P^3, 3)
             moments.append(cell_volume * jnp.einsum("ntw,nwc->ntc", w.weights, u))  # (N_k, 4, 3)
         m = jnp.concatenate(moments, axis=0) if len(moments) > 1 else moments[0]
+        m = m.astype(jnp.float64)
         if order is not None:
             m = m[order]
         velocity = m[:, 0]
@@ -533,12 +539,12 @@ def _make_operators(grid: FCMGrid):
         kx = two_pi_over_l * n1
         ky = two_pi_over_l * (n2 - s * n1)
         kz = two_pi_over_l * n3
-        kx, ky, kz = jnp.broadcast_arrays(kx, ky, kz)
+        kx, ky, kz = (v.astype(wdt) for v in jnp.broadcast_arrays(kx, ky, kz))
         k2 = kx**2 + ky**2 + kz**2
         # double where: k = 0 (and dropped Nyquist modes) never divide.
         k2_safe = jnp.where(keep, k2, 1.0)
         k_dot_f = (kx * f_hat[0] + ky * f_hat[1] + kz * f_hat[2]) / k2_safe
-        scale = jnp.where(keep, 1.0 / (eta * k2_safe), 0.0)
+        scale = jnp.where(keep, 1.0 / (eta * k2_safe), 0.0).astype(wdt)
         u_hat = jnp.stack([
             (f_hat[0] - kx * k_dot_f) * scale,
             (f_hat[1] - ky * k_dot_f) * scale,
@@ -596,6 +602,7 @@ def fcm_solver(
     fold_strain: bool = True,
     window_tol: float | None = None,
     particle_radii=None,
+    precision: str = "float64",
 ) -> FCMSolver:
     """Build the FCM far-field functions for a cubic Lees-Edwards box.
 
@@ -619,6 +626,9 @@ def fcm_solver(
         (concrete): each radius kind then gets a window sized for itself
         rather than for the largest (in a 1:1.4 mixture the small spheres' P^3
         is 0.55x the large ones'); the radii passed later must be these.
+      precision: "float64", or "float32": the grid's arithmetic (spreading,
+        FFTs, interpolation) in single precision, the particles' forces and
+        moments in double (FCMGrid.precision).
     Returns:
       FCMSolver of jitted pure functions.
     Raises:
@@ -662,8 +672,10 @@ def fcm_solver(
             f"Gaussian window of {2 * half_width + 1} nodes per side does not fit "
             f"n_grid = {n_grid} (box L = {box_length}): use a larger box or a "
             f"looser tol")
+    if precision not in ("float64", "float32"):
+        raise ValueError(f"precision = {precision!r} must be 'float64' or 'float32'")
     grid = FCMGrid(float(box_length), n_grid, half_width, float(viscosity),
-                   (a_min, a_max), bool(fold_strain), groups, half_widths)
+                   (a_min, a_max), bool(fold_strain), groups, half_widths, precision)
     strain, make_windows, spread_w, interpolate_w, stokes_s = _make_operators(grid)
     eta = grid.viscosity
 

@@ -108,6 +108,7 @@ def make_simulation(
     lubrication_midpoint: bool | None = None,
     nonsymmetric_solver: str = "bicgstab",
     far_field_tol: float | None = None,
+    fcm_precision: str = "float64",
 ):
     """Build the pure functions of a scene.
 
@@ -122,6 +123,9 @@ def make_simulation(
       far_field_tol: relative residual of the far field's GMRES; None:
         10 cg_tol (jaxsusp.velocity.FAR_FIELD_TOL_FACTOR, where the measured
         velocity errors behind it are).
+      fcm_precision: the far field's fine FCM grid in "float64" (default) or
+        "float32" (0.83x the time per step at N = 1000, velocities within
+        ~1e-7 of the float64 ones; jaxsusp.velocity.SolveSettings).
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
         cluster_rounds, coarse_cells, coarse_motions, load_coupling, lubrication_midpoint,
         nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
@@ -147,7 +151,8 @@ def make_simulation(
     solve = _vel.SolveSettings(cg_tol, cg_maxiter, direct_fallback, range_fraction, preconditioner, cluster_rounds,
                                load_coupling=load_coupling, lubrication_midpoint=lubrication_midpoint,
                                nonsymmetric_solver=nonsymmetric_solver, coarse_cells=coarse_cells,
-                               coarse_motions=coarse_motions, far_field_tol=far_field_tol)
+                               coarse_motions=coarse_motions, far_field_tol=far_field_tol,
+                               fcm_precision=fcm_precision)
     step = _sc.StepSettings(dt_safety, max_strain_step, gap_fraction, compression_fraction,
                             compression_force_fraction, accept_fraction, max_rejections, max_steps, step_tol)
     # The key holds the tolerance and the options in use (given here or by the scene;
@@ -180,7 +185,7 @@ def _compiled(structure, solve: _vel.SolveSettings, step: _sc.StepSettings) -> _
         from . import farfield as _farfield
 
         ff = _farfield.far_field_model(radii_np, L, gmres_tol=solve.far_field_gmres_tol, lubrication=lub,
-                                       gap_cutoff=gap_cut)
+                                       gap_cutoff=gap_cut, grid_precision=solve.fcm_precision)
         if lub:
             # Lubrication minus FCM's own pair resistance (jaxsusp.fcm_pair), same interface.
             hydro = ff.near_field

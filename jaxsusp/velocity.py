@@ -60,6 +60,9 @@ class SolveSettings:
 
     cg_tol, cg_maxiter: CG (near field) or GMRES (far field) relative residual
       and cap (jaxsusp.simulate.make_simulation documents the default).
+    fcm_precision: arithmetic of the far field's fine FCM grid, "float64" or
+      "float32" (farfield.far_field_model's grid_precision; its coarse grid
+      is float32 either way).
     far_field_tol: relative residual of the far field's GMRES; None:
       FAR_FIELD_TOL_FACTOR cg_tol (``far_field_gmres_tol``).
     direct_fallback: where CG does not converge within cg_maxiter (a stiff,
@@ -112,6 +115,7 @@ class SolveSettings:
     lubrication_midpoint: bool = False
     nonsymmetric_solver: str = "bicgstab"
     far_field_tol: float | None = None
+    fcm_precision: str = "float64"
 
     def __post_init__(self):
         if not 0.0 < self.far_field_gmres_tol < 1.0:
@@ -125,6 +129,9 @@ class SolveSettings:
         if self.coarse_motions not in (3, 6):
             raise ValueError(f"SolveSettings: coarse_motions = {self.coarse_motions!r} must be 6 (the cells' rigid "
                              "motions) or 3 (their translations)")
+        if self.fcm_precision not in ("float64", "float32"):
+            raise ValueError(f"SolveSettings: fcm_precision = {self.fcm_precision!r} is not one of "
+                             "'float64', 'float32'")
         if self.nonsymmetric_solver not in ("bicgstab", "gmres"):
             raise ValueError(f"SolveSettings: nonsymmetric_solver = {self.nonsymmetric_solver!r} is not one of "
                              "'bicgstab', 'gmres'")

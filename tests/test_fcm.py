@@ -340,6 +340,33 @@ def test_windows_wrapping_the_box_match_lattice_sum_and_prebuilt_windows_match_a
     assert _rel_err(e_k, e_ref[0]) < tol
 
 
+def test_single_precision_grid_matches_the_double_one():
+    """precision="float32": spreading, FFTs and interpolation in single precision,
+    the particles' moments in double. At the far field's accuracy (tol 1e-3,
+    per-kind windows) it meets the lattice sum as the float64 grid does and
+    differs from it by single-precision round-off only."""
+    tol, box_length, s = 1e-3, 12.0, 0.3
+    n = fcm.grid_for_accuracy(1.0, box_length, tol)
+    y = jnp.array(_Y3)
+    args = (jnp.array(_F3), jnp.array(_T3), jnp.array(_S3))
+    solvers = {p: fcm.fcm_solver(box_length, n, radii_kinds=(1.0, 1.4), tol=tol, particle_radii=_A3, precision=p)
+               for p in ("float64", "float32")}
+    assert solvers["float32"].grid.precision == "float32"
+    win = solvers["float32"].windows(y, jnp.array(_A3), s)
+    assert all(w.weights.dtype == jnp.float32 and w.xy.dtype == jnp.float32 for w in win.kinds)
+    assert solvers["float32"].spread(y, jnp.array(_A3), *args, s).dtype == jnp.float32
+    ref = SpectralFCM(_Y3, _A3, box_length, s).apply(_F3[None], _T3[None], _S3[None])
+    double = solvers["float64"].apply(y, jnp.array(_A3), *args, s)
+    single = solvers["float32"].apply(y, jnp.array(_A3), *args, s)
+    for got, want, r in zip(single, double, ref):
+        assert got.dtype == jnp.float64
+        assert _rel_err(got, r[0]) < tol
+        diff = _rel_err(got, np.asarray(want))
+        assert 1e-12 < diff < 1e-5, diff
+    with pytest.raises(ValueError, match="precision"):
+        fcm.fcm_solver(box_length, n, precision="float16")
+
+
 def test_rigid_mobility_in_shear_matches_lattice_sum():
     tol, box_length, s = 1e-8, 12.0, 0.3
     solver = _solver(box_length, fcm.grid_for_accuracy(1.0, box_length, tol), (1.0, 1.4), tol)

@@ -288,6 +288,7 @@ def test_runner_caps_steps_per_chunk(scene):
     ("coarse_cells", 0, "coarse_cells = 0 must be an integer in 1..8"),
     ("coarse_cells", 2.0, "coarse_cells = 2.0 must be an integer"),
     ("coarse_motions", 4, "coarse_motions = 4 must be 6"),
+    ("fcm_precision", "half", "fcm_precision = 'half' is not one of"),
     ("nonsymmetric_solver", "cg", "nonsymmetric_solver = 'cg' is not one of"),
     ("cluster_rounds", 9, "cluster_rounds = 9 must be an integer in 1..4"),
 ])
