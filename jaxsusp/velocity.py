@@ -79,7 +79,8 @@ class SolveSettings:
       6 x 6 block), "cluster" (exact blocks of clusters of up to
       2**cluster_rounds strongly coupled particles, jaxsusp.clusters) or
       "two_level" (block Jacobi plus the rigid motions of coarse_cells^3
-      cells of the box, jaxsusp.two_level). The far field's inner
+      cells of the box, jaxsusp.two_level; coarse_motions 3: their
+      translations only). The far field's inner
       near-field solve always uses block Jacobi.
     member_axis: None, or the vmap axis name of batched members
       (jaxsusp.members sets it; jaxsusp.solve.with_direct_fallback uses it).
