@@ -216,23 +216,35 @@ def interleaved_chunk_times(scene, settings: list, preshear: float, chunk: float
     st = sims[0].init(x / scene.box_length)
     _, st, _ = advance_until(sims[0], st, sims[0].params, preshear)
     jax.block_until_ready(st.u)
-    s0 = float(st.strain)
-    times = [[] for _ in sims]
-    info = [None] * len(sims)
+    out = []
+    for ms, end, cs in interleaved_runs(sims, st, chunk, repeats):
+        out.append(dict(listed_slots=int(st.y.shape[0]), ms_best=float(ms.min()), ms_q25=float(np.quantile(ms, 0.25)),
+                        ms_median=float(np.median(ms)), steps=int(cs.steps), iterations=int(cs.total_iterations),
+                        max_iterations=int(cs.max_iterations), direct_solves=int(cs.direct_solves),
+                        eta=float(cs.mean["eta"]), slots=int(end.y.shape[0])))
+    return out
+
+
+def interleaved_runs(sims: list, state, chunk: float, repeats: int) -> list:
+    """The same ``chunk`` of strain from ``state`` with each simulation of ``sims``:
+    each compiled on it once, then run ``repeats`` times per simulation in turns
+    (a slow spell of a shared machine hits all of them). Returns one
+    (ms per step of each turn (repeats,) array, end state, ChunkStats) per simulation."""
+    import jax
+    import numpy as np
+
+    from jaxsusp.neighbours import advance_until
+
+    s0 = float(state.strain)
     for sim in sims:                                            # compile
-        jax.block_until_ready(advance_until(sim, st, sim.params, s0 + chunk)[1].u)
+        jax.block_until_ready(advance_until(sim, state, sim.params, s0 + chunk)[1].u)
+    times = [[] for _ in sims]
+    last = [None] * len(sims)
     for _ in range(repeats):
         for k, sim in enumerate(sims):
             t0 = time.perf_counter()
-            _, end, cs = advance_until(sim, st, sim.params, s0 + chunk)
+            _, end, cs = advance_until(sim, state, sim.params, s0 + chunk)
             jax.block_until_ready(end.u)
-            steps = int(cs.steps)
-            times[k].append((time.perf_counter() - t0) / steps)
-            info[k] = dict(steps=steps, iterations=int(cs.total_iterations), max_iterations=int(cs.max_iterations),
-                           direct_solves=int(cs.direct_solves), eta=float(cs.mean["eta"]), slots=int(end.y.shape[0]))
-    out = []
-    for k in range(len(sims)):
-        ms = 1e3 * np.array(times[k])
-        out.append(dict(listed_slots=int(st.y.shape[0]), ms_best=float(ms.min()), ms_q25=float(np.quantile(ms, 0.25)),
-                        ms_median=float(np.median(ms)), **info[k]))
-    return out
+            times[k].append(1e3 * (time.perf_counter() - t0) / int(cs.steps))
+            last[k] = (end, cs)
+    return [(np.array(t), end, cs) for t, (end, cs) in zip(times, last)]

@@ -34,9 +34,10 @@ import numpy as np  # noqa: E402
 from _common import RESULTS, machine  # noqa: E402
 
 
-def configurations(new_api: bool):
-    """(name, far_field_model keywords) of the settings measured."""
-    if not new_api:
+def configurations(params):
+    """(name, far_field_model keywords) of the settings measured; ``params``: the
+    names far_field_model takes (the old path has fewer)."""
+    if "coarse_grid" not in params:
         return [(f"fcm_tol {t:g}", dict(fcm_tol=t)) for t in (1e-2, 3e-3, 1e-3, 3e-4, 1e-4)]
     # New path: fcm_tol sets the grid, window_tol (default 3e-3) the windows.
     rows = [(f"fcm_tol {t:g}", dict(fcm_tol=t)) for t in (1e-2, 1e-3, 1e-4)]
@@ -44,7 +45,6 @@ def configurations(new_api: bool):
     rows += [("fcm_tol 0.001, one level", dict(fcm_tol=1e-3, coarse_grid=None))]
     # The simulation's default since 2026-12-18: GMRES at 10 cg_tol = 1e-5.
     rows += [("fcm_tol 0.001, GMRES 1e-5 (default)", dict(fcm_tol=1e-3, gmres_tol=1e-5))]
-    params = inspect.signature(farfield_model()).parameters
     if "coarse_precision" in params:
         # Since 2026-12-24 the coarse grid is float32 by default; the fine one may be.
         rows += [("fcm_tol 0.001, GMRES 1e-5, coarse grid float64", dict(fcm_tol=1e-3, gmres_tol=1e-5,
@@ -54,18 +54,13 @@ def configurations(new_api: bool):
     return rows
 
 
-def farfield_model():
-    from jaxsusp import farfield
-
-    return farfield.far_field_model
-
-
 def measure(label: str):
     from jaxsusp import farfield, packing, simulate, velocity
     from jaxsusp.neighbours import advance_until
     from jaxsusp.scene import Scene
 
-    new_api = "coarse_grid" in inspect.signature(farfield.far_field_model).parameters
+    params = inspect.signature(farfield.far_field_model).parameters
+    new_api = "coarse_grid" in params
     scene = Scene(0.4, n_particles=200, far_field=True, mu=("constant", 0.5), reduced_shear_rate=1.0, seed=3)
     positions, _ = packing.random_packing(scene)
     sim = simulate.make_simulation(scene)
@@ -89,7 +84,7 @@ def measure(label: str):
     # the machine's drifts then hit all settings alike.
     # GMRES at 1e-6 unless a setting names its own tolerance.
     built = [(name, *build(kw.get("gmres_tol", 1e-6), **{k: v for k, v in kw.items() if k != "gmres_tol"}))
-             for name, kw in configurations(new_api)]
+             for name, kw in configurations(params)]
     results = {name: jax.block_until_ready(f(state, sim.params)) for name, f, _ in built}
     best = {name: np.inf for name, _, _ in built}
     for _ in range(5):

@@ -10,10 +10,10 @@ This script builds three programs of one far-field scene in one process:
 * "coarse single": the coarse grid float32 (the default since);
 * "all single": both float32 (make_simulation(fcm_precision="float32")),
 
-shears the packing --preshear strain with the first, runs the same --strain
-from that state with each (steps, iterations, eta and the largest change of a
-fractional position against "double" over that stretch), then times that
-stretch --repeats times per program, in turns. Prints and writes
+shears the packing with the first, then runs the same --strain from that
+state --repeats times per program, in turns (_common.interleaved_runs): steps,
+iterations, eta and the largest change of a fractional position against
+"double" over that stretch. Prints and writes
 results/farfield_precision[_TAG].{json,md}: best and median ms per step and
 the median of the per-turn ratios to "double".
 
@@ -24,14 +24,13 @@ from __future__ import annotations
 
 import argparse
 import functools
-import time
 
 import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from _common import add_tag_argument, tagged, write  # noqa: E402
+from _common import add_tag_argument, interleaved_runs, tagged, write  # noqa: E402
 
 from jaxsusp import farfield, packing, simulate  # noqa: E402
 from jaxsusp.neighbours import advance_until  # noqa: E402
@@ -64,27 +63,14 @@ def measure(n, phi, preshear, strain, repeats):
     x, _ = packing.random_packing(scene)
     sims = programs(scene)
     _, st, _ = advance_until(sims[0], sims[0].init(x / scene.box_length), sims[0].params, preshear)
-    s0 = float(st.strain)
-    runs = []
-    for sim in sims:                                            # compile, and what each gives
-        _, end, cs = advance_until(sim, st, sim.params, s0 + strain)
-        jax.block_until_ready(end.u)
-        runs.append((np.asarray(end.u), cs))
-    times = [[] for _ in sims]
-    for _ in range(repeats):
-        for k, sim in enumerate(sims):
-            t0 = time.perf_counter()
-            _, end, cs = advance_until(sim, st, sim.params, s0 + strain)
-            jax.block_until_ready(end.u)
-            times[k].append(1e3 * (time.perf_counter() - t0) / int(cs.steps))
-    times = np.array(times)
+    runs = interleaved_runs(sims, st, strain, repeats)
+    ms0, end0, _ = runs[0]
     rows = []
-    for k, (name, grid, coarse) in enumerate(VARIANTS):
-        u, cs = runs[k]
-        du = np.abs(u - runs[0][0])
+    for (name, grid, coarse), (ms, end, cs) in zip(VARIANTS, runs):
+        du = np.abs(np.asarray(end.u) - np.asarray(end0.u))
         rows.append({"N": n, "phi": phi, "variant": name, "fine_grid": grid, "coarse_grid": coarse,
-                     "ms_best": float(times[k].min()), "ms_median": float(np.median(times[k])),
-                     "ratio_median": float(np.median(times[k] / times[0])), "steps": int(cs.steps),
+                     "ms_best": float(ms.min()), "ms_median": float(np.median(ms)),
+                     "ratio_median": float(np.median(ms / ms0)), "steps": int(cs.steps),
                      "iterations": int(cs.total_iterations), "eta": float(cs.mean["eta"]),
                      "max_du": float(np.minimum(du, 1.0 - du).max())})
         print(rows[-1], flush=True)

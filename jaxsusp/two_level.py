@@ -121,21 +121,16 @@ def coarse_operator(op, space: CoarseSpace):
     3 x 3 block."""
     c, r = space.cell, space.r
     nc, m = space.n_cells, space.motions
+    # W_i^T B W_j: the Galerkin block, or with translations only B's 3 x 3 corner.
+    block = _galerkin_block if m == 6 else (lambda b, r_i, r_j: b[..., :3, :3])
     a_c = jnp.zeros((nc, nc, m, m), r.dtype)
-    if m == 3:
-        a_c = a_c.at[c, c].add(op.diag[:, :3, :3])
-    else:
-        a_c = a_c.at[c, c].add(_galerkin_block(op.diag, r, r))
+    a_c = a_c.at[c, c].add(block(op.diag, r, r))
     if op.i is not None:
         # Padding pairs point outside 0..N-1 or carry zero blocks: either adds nothing.
         n = r.shape[0]
         i, j = jnp.minimum(op.i, n - 1), jnp.minimum(op.j, n - 1)
-        if m == 3:
-            a_c = a_c.at[c[i], c[j]].add(jnp.moveaxis(op.upper_t[:3, :3], -1, 0))
-            a_c = a_c.at[c[j], c[i]].add(jnp.moveaxis(op.lower_t[:3, :3], -1, 0))
-        else:
-            a_c = a_c.at[c[i], c[j]].add(_galerkin_block(op.upper, r[i], r[j]))
-            a_c = a_c.at[c[j], c[i]].add(_galerkin_block(op.lower, r[j], r[i]))
+        a_c = a_c.at[c[i], c[j]].add(block(op.upper, r[i], r[j]))
+        a_c = a_c.at[c[j], c[i]].add(block(op.lower, r[j], r[i]))
     a_c = jnp.transpose(a_c, (0, 2, 1, 3)).reshape(m * nc, m * nc)
     # Empty cells: identity rows, decoupled from the rest (their W^T r is zero).
     empty = jnp.repeat(jnp.zeros(nc, bool).at[c].set(True), m) == 0
@@ -154,17 +149,20 @@ def two_level_preconditioner(op, smoother: Callable, space: CoarseSpace) -> Call
     # An explicit inverse: one (m C)^2 product per application, where two
     # triangular solves of an LU cost several times more on the CPU.
     inv = jnp.linalg.inv(coarse_operator(op, space))
-    if space.motions == 3:
-        def apply(r):
-            y_c = (inv @ jax.ops.segment_sum(r[:, :3], space.cell, nc).reshape(-1)).reshape(nc, 3)
-            return smoother(r) + jnp.pad(y_c[space.cell], ((0, 0), (0, 3)))
+    m = space.motions
+    w = rigid_maps(space) if m == 6 else None
 
-        return apply
-    w = rigid_maps(space)
+    def restrict(r):
+        """W_i^T r_i, (N, m); with translations only (W_i = [I, 0]^T) the force part."""
+        return r[:, :3] if w is None else jnp.einsum("nba,nb->na", w, r)
+
+    def prolong(y):
+        """W_i y, (N, 6)."""
+        return jnp.pad(y, ((0, 0), (0, 3))) if w is None else jnp.einsum("nab,nb->na", w, y)
 
     def apply(r):
-        r_c = jax.ops.segment_sum(jnp.einsum("nba,nb->na", w, r), space.cell, nc)
-        y_c = (inv @ r_c.reshape(-1)).reshape(nc, 6)
-        return smoother(r) + jnp.einsum("nab,nb->na", w, y_c[space.cell])
+        r_c = jax.ops.segment_sum(restrict(r), space.cell, nc)
+        y_c = (inv @ r_c.reshape(-1)).reshape(nc, m)
+        return smoother(r) + prolong(y_c[space.cell])
 
     return apply
