@@ -245,12 +245,13 @@ def far_field_model(
         residual, equal to it in exact arithmetic (tests/test_farfield.py
         compares the two).
       grid_precision: arithmetic of the fine grid (fcm.fcm_solver's
-        precision): "float64", or "float32" (0.83x the time per step at
-        N = 1000, 0.92x at 200; the velocities move by ~1e-7 of themselves,
-        far below FCM's own 1e-3; docs/numerics.md "Far field: GMRES").
+        precision): "float64", or "float32" (0.82x the time per step at
+        N = 1000, 0.95x at 200, benchmarks/farfield_precision.py; the
+        velocities move by ~1e-7 of themselves per round trip, far below
+        FCM's own 1e-3; docs/numerics.md "Far field: GMRES").
       coarse_precision: arithmetic of the coarse grid, "float32" by default:
         it only preconditions (flexible GMRES), so the solution is the same to
-        the GMRES tolerance, at 0.91-0.96x the time per step.
+        the GMRES tolerance, at 0.87-0.97x the time per step.
       lubrication: build the near-field correction (near_field, correction).
       gap_cutoff, taper, xi_floor: of the correction, as
         lubrication.pair_resistance (gap_cutoff in units of the pair's mean

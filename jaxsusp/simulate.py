@@ -124,8 +124,9 @@ def make_simulation(
         10 cg_tol (jaxsusp.velocity.FAR_FIELD_TOL_FACTOR, where the measured
         velocity errors behind it are).
       fcm_precision: the far field's fine FCM grid in "float64" (default) or
-        "float32" (0.83x the time per step at N = 1000, velocities within
-        ~1e-7 of the float64 ones; jaxsusp.velocity.SolveSettings).
+        "float32" (0.82x the time per step at N = 1000, 0.95x at 200;
+        velocities within ~1e-7 of the float64 ones per FFT round trip, 2.4e-6
+        in a coupled solve; jaxsusp.velocity.SolveSettings).
       cg_maxiter, direct_fallback, range_fraction, preconditioner,
         cluster_rounds, coarse_cells, coarse_motions, load_coupling, lubrication_midpoint,
         nonsymmetric_solver: the velocity solve (jaxsusp.velocity.SolveSettings).
